@@ -1,0 +1,326 @@
+"""The vector runner: many copies of a PettingZoo task stepped as one batch of per-agent arrays.
+
+Two kinds of environment feed it through one interface, `BatchedEnv`:
+- native batched ports (the stochastic game, MPE), whose state carries a leading env axis so that stepping every copy
+  is one array operation; their single-copy PettingZoo view is `ParallelView` over the same code;
+- any PettingZoo `ParallelEnv`, wrapped copy by copy in `LoopedParallelEnv` (MuJoCo, third-party envs).
+
+`VectorEnv` adds what every training loop needs on top: automatic reset, the final observation of a finished episode
+(for bootstrapping at truncation), and team episode statistics.
+
+Array conventions: every per-agent quantity is a dict keyed by agent name holding an array whose first axis is the
+env copy, e.g. ``obs["agent_0"].shape == (num_envs, *obs_shape)``. Agents may differ in observation and action spaces.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+
+AgentArrays = dict[str, np.ndarray]
+StepResult = tuple[AgentArrays, AgentArrays, AgentArrays, AgentArrays, dict[str, Any]]
+
+
+def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], num_envs: int) -> AgentArrays:
+    """Validate a batch of actions against each agent's single-copy action space and return them as arrays.
+
+    Nothing is coerced: a float action for a discrete space, a wrong shape, a value outside a discrete range or a
+    non-finite continuous action raises a ValueError naming the agent, the value and what was expected.
+    """
+    missing = sorted(set(spaces) - set(actions))
+    extra = sorted(set(actions) - set(spaces))
+    if missing or extra:
+        raise ValueError(f"actions must have one entry per agent {sorted(spaces)}; missing {missing}, unknown {extra}")
+    checked = {}
+    for agent, space in spaces.items():
+        action = np.asarray(actions[agent])
+        if isinstance(space, gymnasium.spaces.Discrete):
+            if action.shape != (num_envs,):
+                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected ({num_envs},) integers")
+            if not np.issubdtype(action.dtype, np.integer):
+                raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected integers in [0, {space.n})")
+            bad = (action < space.start) | (action >= space.start + space.n)
+            if bad.any():
+                raise ValueError(
+                    f"action {action[bad][0]} of {agent!r} is outside its action space "
+                    f"[{space.start}, {space.start + space.n - 1}]"
+                )
+        elif isinstance(space, gymnasium.spaces.Box):
+            expected = (num_envs, *space.shape)
+            if action.shape != expected:
+                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {expected}")
+            if not np.issubdtype(action.dtype, np.floating):
+                raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
+            if not np.isfinite(action).all():
+                raise ValueError(f"action of {agent!r} contains NaN or inf: {action}")
+        else:
+            raise TypeError(f"action space {space} of {agent!r} is not supported (Discrete or Box)")
+        checked[agent] = action
+    return checked
+
+
+class BatchedEnv(abc.ABC):
+    """`num_envs` copies of one task, stepped together; what `VectorEnv` drives.
+
+    Implementations set `possible_agents`, `num_envs` and `metadata`, and implement `observation_space`,
+    `action_space`, `_reset` and `_step`. Observations are float32. `step` does not reset finished copies:
+    `VectorEnv` does that, so a natively batched env only needs to reset a subset of its copies.
+
+    Infos returned by `_reset` and `_step` are a dict whose values are either a per-env array (a fact about the step,
+    e.g. ``success``) or a dict keyed by agent of per-env arrays (a fact about the current observation, e.g.
+    ``action_mask``).
+    """
+
+    possible_agents: list[str]
+    num_envs: int
+    metadata: dict[str, Any] = {}
+    render_mode: str | None = None
+
+    @abc.abstractmethod
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        """Observation space of one copy for `agent`."""
+
+    @abc.abstractmethod
+    def action_space(self, agent: str) -> gymnasium.Space:
+        """Action space of one copy for `agent`."""
+
+    @abc.abstractmethod
+    def _reset(self, env_mask: np.ndarray, seed: int | None) -> tuple[AgentArrays, dict[str, Any]]:
+        """Reset the copies where `env_mask` is True; return observations of all copies."""
+
+    @abc.abstractmethod
+    def _step(self, actions: AgentArrays) -> StepResult:
+        """Advance every copy by one joint step with validated actions."""
+
+    def reset(self, seed: int | None = None, env_mask: np.ndarray | None = None) -> tuple[AgentArrays, dict[str, Any]]:
+        """Reset the copies in `env_mask` (all when None); `seed` reseeds the whole batch."""
+        if env_mask is None:
+            env_mask = np.ones(self.num_envs, dtype=bool)
+        return self._reset(np.asarray(env_mask, dtype=bool), seed)
+
+    def step(self, actions: dict[str, Any]) -> StepResult:
+        """Step all copies; returns (obs, rewards, terminations, truncations, infos), each per agent of shape (E, ...)."""
+        spaces = {agent: self.action_space(agent) for agent in self.possible_agents}
+        return self._step(check_actions(actions, spaces, self.num_envs))
+
+    def render(self) -> np.ndarray | None:
+        """Render copy 0 (only where the env supports a render mode)."""
+        return None
+
+    def close(self) -> None:
+        """Release resources."""
+
+
+class ParallelView(ParallelEnv):
+    """The PettingZoo ParallelEnv of one copy of a `BatchedEnv`: the same code path as the batched runner.
+
+    After an episode ends `agents` is empty, and stepping again raises until `reset` is called.
+    """
+
+    def __init__(self, batched: BatchedEnv):
+        if batched.num_envs != 1:
+            raise ValueError(f"ParallelView needs a BatchedEnv with num_envs=1, got {batched.num_envs}")
+        self.batched = batched
+        self.possible_agents = list(batched.possible_agents)
+        self.agents: list[str] = []
+        self.metadata = batched.metadata
+        self.render_mode = batched.render_mode
+
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        return self.batched.observation_space(agent)
+
+    def action_space(self, agent: str) -> gymnasium.Space:
+        return self.batched.action_space(agent)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.batched.reset(seed=seed)
+        self.agents = list(self.possible_agents)
+        return {a: obs[a][0] for a in self.agents}, self._agent_infos(infos)
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
+        batched_actions = {agent: np.asarray(action)[None] for agent, action in actions.items()}
+        obs, rewards, terms, truncs, infos = self.batched.step(batched_actions)
+        agents = self.agents
+        out = (
+            {a: obs[a][0] for a in agents},
+            {a: float(rewards[a][0]) for a in agents},
+            {a: bool(terms[a][0]) for a in agents},
+            {a: bool(truncs[a][0]) for a in agents},
+            self._agent_infos(infos),
+        )
+        self.agents = [a for a in agents if not (out[2][a] or out[3][a])]
+        return out
+
+    def _agent_infos(self, infos: dict[str, Any]) -> dict[str, dict[str, Any]]:
+        per_agent: dict[str, dict[str, Any]] = {a: {} for a in self.possible_agents}
+        for key, value in infos.items():
+            for agent in self.possible_agents:
+                per_agent[agent][key] = value[agent][0] if isinstance(value, dict) else value[0]
+        return {a: per_agent[a] for a in self.agents}
+
+    def state(self) -> np.ndarray:
+        if not hasattr(self.batched, "state"):
+            raise AttributeError(f"{type(self.batched).__name__} has no global state")
+        return self.batched.state()[0]
+
+    def render(self):
+        return self.batched.render()
+
+    def close(self):
+        self.batched.close()
+
+
+class LoopedParallelEnv(BatchedEnv):
+    """`num_envs` independent PettingZoo ParallelEnvs stepped one after another in this process.
+
+    For environments that are not natively batched (e.g. MuJoCo). Every agent must stay in the episode until it ends
+    together (terminated or truncated at the same step), which holds for the cooperative tasks here.
+    """
+
+    def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]]):
+        if len(env_fns) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {len(env_fns)}")
+        self.envs = [fn() for fn in env_fns]
+        self.num_envs = len(self.envs)
+        first = self.envs[0]
+        self.possible_agents = list(first.possible_agents)
+        self.metadata = first.metadata
+        self.render_mode = getattr(first, "render_mode", None)
+        self._seed_rng = np.random.default_rng()
+        self._last_obs: list[dict[str, np.ndarray]] = [{} for _ in self.envs]
+
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        return self.envs[0].observation_space(agent)
+
+    def action_space(self, agent: str) -> gymnasium.Space:
+        return self.envs[0].action_space(agent)
+
+    def _reset(self, env_mask, seed):
+        if seed is not None:
+            self._seed_rng = np.random.default_rng(seed)
+        infos_per_env: list[dict] = [{} for _ in self.envs]
+        for i in np.flatnonzero(env_mask):
+            copy_seed = int(self._seed_rng.integers(2**31 - 1))
+            self._last_obs[i], infos_per_env[i] = self.envs[i].reset(seed=copy_seed)
+        return self._stack_obs(), self._stack_agent_infos(infos_per_env, env_mask)
+
+    def _step(self, actions):
+        rewards = {a: np.zeros(self.num_envs, dtype=np.float32) for a in self.possible_agents}
+        terms = {a: np.zeros(self.num_envs, dtype=bool) for a in self.possible_agents}
+        truncs = {a: np.zeros(self.num_envs, dtype=bool) for a in self.possible_agents}
+        infos_per_env = []
+        for i, env in enumerate(self.envs):
+            obs, reward, term, trunc, info = env.step({a: actions[a][i] for a in self.possible_agents})
+            self._last_obs[i] = obs
+            for a in self.possible_agents:
+                rewards[a][i], terms[a][i], truncs[a][i] = reward[a], term[a], trunc[a]
+            infos_per_env.append(info)
+        everywhere = np.ones(self.num_envs, dtype=bool)
+        return self._stack_obs(), rewards, terms, truncs, self._stack_agent_infos(infos_per_env, everywhere)
+
+    def _stack_obs(self) -> AgentArrays:
+        return {
+            a: np.stack([np.asarray(obs[a], dtype=np.float32) for obs in self._last_obs]) for a in self.possible_agents
+        }
+
+    def _stack_agent_infos(self, infos_per_env: list[dict], valid: np.ndarray) -> dict[str, Any]:
+        """Per-env numeric infos of the first agent become per-env arrays; `action_mask` stays per agent."""
+        stacked: dict[str, Any] = {}
+        first_valid = int(np.flatnonzero(valid)[0]) if valid.any() else None
+        if first_valid is None or not infos_per_env[first_valid]:
+            return stacked
+        sample = next(iter(infos_per_env[first_valid].values()), {})
+        for key, value in sample.items():
+            if key == "action_mask":
+                stacked[key] = {
+                    a: np.stack([np.asarray(info.get(a, {}).get(key, value)) for info in infos_per_env])
+                    for a in self.possible_agents
+                }
+            elif np.isscalar(value) or isinstance(value, np.ndarray):
+                first_agent = self.possible_agents[0]
+                fill = np.zeros_like(np.asarray(value))
+                stacked[key] = np.stack([np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env])
+        return stacked
+
+    def render(self):
+        return self.envs[0].render()
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+class VectorEnv:
+    """Automatic reset, final observations and team episode statistics over a `BatchedEnv`.
+
+    `step` returns ``(obs, rewards, terminations, truncations, infos)``: per-agent dicts of ``(num_envs, ...)`` arrays.
+    A copy whose episode ended this step (every agent terminated or truncated) is reset at once, so `obs` holds its
+    first observation of the next episode; ``infos`` then carries
+
+    - ``"final_obs"``: per agent, the last observation of each copy (bootstrap from it at truncation; equal to `obs`
+      for copies that did not finish),
+    - ``"done"``: (num_envs,) bool, which copies finished,
+    - ``"episode_return"`` / ``"episode_length"``: (num_envs,) team return (the shared reward summed over time; with
+      per-agent rewards, their mean over agents) and length, valid where ``done``,
+    - the env's own per-env infos of the step (e.g. ``"success"``), describing the final step where ``done``,
+    - per-agent infos (e.g. ``"action_mask"``) describing the returned `obs`.
+    """
+
+    def __init__(self, batched: BatchedEnv):
+        self.env = batched
+        self.num_envs = batched.num_envs
+        self.agents = list(batched.possible_agents)
+        self.num_agents = len(self.agents)
+        self.single_observation_spaces = {a: batched.observation_space(a) for a in self.agents}
+        self.single_action_spaces = {a: batched.action_space(a) for a in self.agents}
+        self._episode_return = np.zeros(self.num_envs, dtype=np.float64)
+        self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
+
+    @classmethod
+    def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int) -> VectorEnv:
+        """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory)."""
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        return cls(LoopedParallelEnv([env_fn] * num_envs))
+
+    def reset(self, seed: int | None = None) -> tuple[AgentArrays, dict[str, Any]]:
+        """Reset every copy; `seed` makes the whole batch reproducible."""
+        self._episode_return[:] = 0.0
+        self._episode_length[:] = 0
+        return self.env.reset(seed=seed)
+
+    def step(self, actions: dict[str, Any]) -> StepResult:
+        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        team_reward = np.mean([rewards[a] for a in self.agents], axis=0)
+        self._episode_return += team_reward
+        self._episode_length += 1
+        done = np.logical_and.reduce([terms[a] | truncs[a] for a in self.agents])
+        infos = dict(infos)
+        infos["done"] = done
+        infos["final_obs"] = obs
+        infos["episode_return"] = self._episode_return.copy()
+        infos["episode_length"] = self._episode_length.copy()
+        if done.any():
+            reset_obs, reset_infos = self.env.reset(env_mask=done)
+            obs = {a: np.where(_rows(done, obs[a]), reset_obs[a], obs[a]) for a in self.agents}
+            for key, value in reset_infos.items():
+                if isinstance(value, dict):
+                    infos[key] = {a: np.where(_rows(done, value[a]), value[a], infos[key][a]) for a in self.agents}
+            self._episode_return[done] = 0.0
+            self._episode_length[done] = 0
+        return obs, rewards, terms, truncs, infos
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _rows(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """Broadcast a per-env mask over the trailing axes of `like`."""
+    return mask.reshape(mask.shape + (1,) * (like.ndim - 1))
