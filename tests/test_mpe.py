@@ -495,7 +495,8 @@ def test_rgb_array_render_changes_when_agents_move(task):
 def test_render_without_mode_returns_none():
     env = mpe.batched_env("simple_spread", num_envs=1)
     env.reset(seed=0)
-    assert env.render() is None
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert env.render() is None
 
 
 @pytest.mark.skipif(matplotlib.get_backend().lower() != "agg", reason="a display is available")
