@@ -1,0 +1,429 @@
+"""Multi-agent MuJoCo: a Gymnasium MuJoCo v5 robot split into agents that each drive some of its joints.
+
+The paper's tasks (HalfCheetah 3x2, Hopper 3x1, Walker2d 3x2, Ant 4x2 at obsk 2; Humanoid 17x1) and every built-in
+partition of Gymnasium-Robotics' ``mamujoco_v1``. Each agent observes its own joints and the joints up to
+`agent_obsk` hops away in the joint graph (the obsk observation), or, with ``observation_mode="full_state"``, the
+whole v5 observation. Reward, termination and truncation are the single-agent ones, shared by every agent.
+
+Observations are gathered from MuJoCo's data arrays with index arrays computed once at construction, so a step costs
+little more than a step of the underlying Gymnasium environment. Docs: docs/envs/mamujoco.md.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium
+import mujoco
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from cleandpo.envs._mamujoco_partitions import (
+    BODY_CATEGORIES,
+    GLOBAL_CATEGORIES,
+    JOINT_CATEGORIES,
+    SCENARIOS,
+    Scenario,
+)
+
+OBSERVATION_MODES = ("obsk", "full_state")
+RENDER_MODES = ("human", "rgb_array", "depth_array")
+# The order in which data arrays are laid out in the gather source; only the arrays an observation uses are copied.
+_SOURCE_ORDER = ("qpos", "qvel", "qfrc_actuator", "cinert", "cvel", "cfrc_ext")
+
+
+def joints_by_depth(own: Sequence[str], edges: Sequence[Sequence[str]], k: int) -> list[list[str]]:
+    """The joints at 0, 1, ..., k hops from any of `own` (breadth-first over hyperedges), each level sorted by name."""
+    neighbours: dict[str, set[str]] = {}
+    for edge in edges:
+        for joint in edge:
+            neighbours.setdefault(joint, set()).update(j for j in edge if j != joint)
+    seen = set(own)
+    frontier = set(own)
+    levels = [sorted(frontier)]
+    for _ in range(k):
+        frontier = {n for joint in frontier for n in neighbours.get(joint, ())} - seen
+        seen |= frontier
+        levels.append(sorted(frontier))
+    return levels
+
+
+def default_local_categories(scenario: str, agent_obsk: int) -> list[list[str]]:
+    """Per depth 0..k: the own joints' categories at depth 0, then qpos only (mamujoco_v1's defaults)."""
+    depth0 = list(SCENARIOS[scenario].depth0_categories)
+    return [depth0] + [["qpos"] for _ in range(agent_obsk)]
+
+
+def default_global_categories() -> list[str]:
+    """Root-joint categories every agent observes."""
+    return list(GLOBAL_CATEGORIES)
+
+
+class MaMuJoCoEnv(ParallelEnv):
+    """PettingZoo ParallelEnv over ``gymnasium.make(f"{scenario}-v5", **gym_kwargs)`` with one agent per joint group.
+
+    Args:
+        scenario: "HalfCheetah", "Hopper", "Walker2d", "Ant" or "Humanoid".
+        agent_conf: the partition, e.g. "3x2" (see `partitions`).
+        agent_obsk: how many joint hops an agent sees beyond its own joints (0: only its own).
+        local_categories: per depth 0..agent_obsk, the data categories read per joint ("qpos", "qvel",
+            "qfrc_actuator") or per body ("cinert", "cvel", "cfrc_ext"; Ant and Humanoid only).
+        global_categories: root-joint categories every agent sees ("qpos", "qvel").
+        observation_mode: "obsk" (default, the paper's decentralised view) or "full_state" (every agent sees the
+            v5 observation, as in the DPO authors' code and the published MaMuJoCo baselines).
+        render_mode: None, "human", "rgb_array" or "depth_array"; on headless Linux with MUJOCO_GL unset, the
+            offscreen modes select MUJOCO_GL=egl.
+        gym_kwargs: passed to `gymnasium.make` (e.g. ``max_episode_steps``, ``ctrl_cost_weight``).
+
+    Local actions are clipped to the action bounds before the v5 step, so the v5 control cost is that of the
+    clipped action (MuJoCo clamps the controls to the same bounds, so the physics does not change).
+    """
+
+    metadata = {"name": "mamujoco_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
+
+    def __init__(
+        self,
+        scenario: str,
+        agent_conf: str,
+        agent_obsk: int = 1,
+        local_categories: Sequence[Sequence[str]] | None = None,
+        global_categories: Sequence[str] | None = None,
+        observation_mode: str = "obsk",
+        render_mode: str | None = None,
+        **gym_kwargs: Any,
+    ):
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; valid choices: {sorted(SCENARIOS)}")
+        spec: Scenario = SCENARIOS[scenario]
+        if agent_conf not in spec.partitions:
+            raise ValueError(
+                f"unknown agent_conf {agent_conf!r} for {scenario}; valid choices: {sorted(spec.partitions)}"
+            )
+        if isinstance(agent_obsk, bool) or not isinstance(agent_obsk, int | np.integer) or agent_obsk < 0:
+            raise ValueError(f"agent_obsk must be an integer >= 0, got {agent_obsk!r}")
+        if observation_mode not in OBSERVATION_MODES:
+            raise ValueError(f"unknown observation_mode {observation_mode!r}; valid choices: {list(OBSERVATION_MODES)}")
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"unknown render_mode {render_mode!r}; valid choices: {[None, *RENDER_MODES]}")
+        self.scenario = scenario
+        self.agent_conf = agent_conf
+        self.agent_obsk = int(agent_obsk)
+        self.observation_mode = observation_mode
+        self.local_categories = _check_local_categories(local_categories, scenario, spec, self.agent_obsk)
+        self.global_categories = _check_global_categories(global_categories)
+
+        if render_mode in ("rgb_array", "depth_array"):
+            _select_headless_gl()
+        self.render_mode = render_mode
+        self._gym_kwargs = dict(gym_kwargs)
+        self.gym_env = gymnasium.make(f"{scenario}-v5", render_mode=render_mode, **gym_kwargs)
+        model = self.gym_env.unwrapped.model
+        self.metadata = {**type(self).metadata, "render_fps": self.gym_env.metadata.get("render_fps")}
+
+        partition = spec.partitions[agent_conf]
+        self.possible_agents = [f"agent_{i}" for i in range(len(partition))]
+        self.agents: list[str] = []
+        self.agent_joints = dict(zip(self.possible_agents, partition, strict=True))
+        joint_info = {joint: _joint_addresses(model, joint, scenario) for joint in spec.joints}
+
+        act_ids = [joint_info[joint][0] for joints in partition for joint in joints]
+        if sorted(act_ids) != list(range(model.nu)):
+            raise ValueError(f"{scenario} {agent_conf} must drive each of the model's {model.nu} actuators once")
+        # Local actions are concatenated in agent order; this gathers them into actuator order (None: the same).
+        order = np.argsort(np.asarray(act_ids, dtype=np.intp))
+        self._to_actuator = None if (order == np.arange(model.nu)).all() else order
+        low, high = self.gym_env.action_space.low, self.gym_env.action_space.high
+        self._low, self._high = low.astype(np.float64), high.astype(np.float64)
+        self._action_spaces: dict[str, gymnasium.spaces.Box] = {}
+        self._action_shapes: list[tuple[int]] = []
+        for agent, joints in self.agent_joints.items():
+            ids = [joint_info[joint][0] for joint in joints]
+            self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
+            self._action_shapes.append((len(ids),))
+        self._action_signature = [(shape, "f") for shape in self._action_shapes]
+
+        self.state_space = self.gym_env.observation_space
+        self._labels: dict[str, list[str]] = {}
+        self._observation_spaces: dict[str, gymnasium.spaces.Box] = {}
+        if observation_mode == "full_state":
+            dim = self.state_space.shape[0]
+            self._labels = {agent: [f"state[{i}]" for i in range(dim)] for agent in self.possible_agents}
+        else:
+            self._build_gather(spec, joint_info)
+        for agent in self.possible_agents:
+            shape = (len(self._labels[agent]),)
+            self._observation_spaces[agent] = gymnasium.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
+        self._state: np.ndarray | None = None
+
+    # --- construction of the observation gather -------------------------------------------------------------------
+
+    def _build_gather(self, spec: Scenario, joint_info: dict[str, tuple[int, int, int]]) -> None:
+        """List what every agent observes, in mamujoco_v1's order, and index it into one source vector."""
+        nbody = self.gym_env.unwrapped.model.nbody
+        elements: list[tuple[str, int]] = []  # (MuJoCo data array, flat element) of every agent, concatenated
+        self._obs_slices: list[tuple[str, int, int]] = []
+        for agent, own in self.agent_joints.items():
+            start = len(elements)
+            labels: list[str] = []
+            reported: dict[str, set[int]] = {name: set() for name in BODY_CATEGORIES}
+            for depth, joints in enumerate(joints_by_depth(own, spec.edges, self.agent_obsk)):
+                for joint in joints:
+                    _, qpos_adr, dof_adr = joint_info[joint]
+                    for category in self.local_categories[depth]:
+                        if category in JOINT_CATEGORIES:
+                            elements.append((category, qpos_adr if category == "qpos" else dof_adr))
+                            labels.append(f"{joint}.{category}")
+                            continue
+                        width = BODY_CATEGORIES[category]
+                        for body in spec.bodies[joint]:  # type: ignore[index]
+                            if body >= nbody:
+                                raise ValueError(f"the {self.scenario} model has {nbody} bodies, the table uses {body}")
+                            if body in reported[category]:
+                                continue  # a body shared by two joints is reported once
+                            reported[category].add(body)
+                            elements.extend((category, body * width + i) for i in range(width))
+                            labels.extend(f"body{body}.{category}[{i}]" for i in range(width))
+            for category in self.global_categories:
+                addresses = spec.global_qpos if category == "qpos" else spec.global_qvel
+                elements.extend((category, adr) for adr in addresses)
+                labels.extend(f"root.{category}[{adr}]" for adr in addresses)
+            self._obs_slices.append((agent, start, len(elements)))
+            self._labels[agent] = labels
+        self._gather = self._locate(elements, spec)
+
+    def _locate(self, elements: list[tuple[str, int]], spec: Scenario) -> np.ndarray:
+        """Positions of `elements` in the source vector that `_observe` gathers from.
+
+        The source is the v5 observation itself where it holds every element (the default for every task: no copy,
+        and its clipping of velocities and contact forces is the one we want); otherwise it is a concatenation of the
+        MuJoCo data arrays the agents read, clipped as the v5 observation would clip them.
+        """
+        blocks = _state_blocks(self.gym_env.unwrapped, self.state_space.shape[0])
+        if all(name in blocks and element >= blocks[name][1] for name, element in elements):
+            self._source_names: list[str] = []
+            self._clips: list[tuple[int, int, float, float]] = []
+            return np.asarray([blocks[name][0] + element - blocks[name][1] for name, element in elements], np.intp)
+        data = self.gym_env.unwrapped.data
+        used = {name for name, _ in elements}
+        self._source_names = [name for name in _SOURCE_ORDER if name in used]
+        offsets, start = {}, 0
+        for name in self._source_names:
+            offsets[name] = start
+            start += getattr(data, name).size
+        bounds = {name: (-bound, bound) for name, bound in spec.clip}
+        if "cfrc_ext" in bounds and "contact_force_range" in self._gym_kwargs:
+            bounds["cfrc_ext"] = tuple(self._gym_kwargs["contact_force_range"])
+        self._clips = [
+            (offsets[name], offsets[name] + getattr(data, name).size, *bounds[name])
+            for name in self._source_names
+            if name in bounds
+        ]
+        self._bind_sources()
+        return np.asarray([offsets[name] + element for name, element in elements], np.intp)
+
+    def _bind_sources(self) -> None:
+        """Cache flat views of the MuJoCo data arrays (they alias MuJoCo's memory, so they stay current)."""
+        data = self.gym_env.unwrapped.data
+        self._sources = []
+        for name in self._source_names:
+            array = getattr(data, name)
+            flat = array.reshape(-1)
+            if not np.shares_memory(flat, array):
+                raise RuntimeError(f"MuJoCo data.{name} is not contiguous; cannot gather from it without copying")
+            self._sources.append(flat)
+
+    # --- PettingZoo API ---------------------------------------------------------------------------------------------
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self._action_spaces[agent]
+
+    def observation_labels(self, agent: str) -> list[str]:
+        """What each entry of `agent`'s observation is, e.g. "hip_1.qvel", "body2.cfrc_ext[3]", "root.qpos[2]"."""
+        return list(self._labels[agent])
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        state, info = self.gym_env.reset(seed=seed, options=options)
+        if self.observation_mode == "obsk" and self._source_names:
+            self._bind_sources()  # in case the gymnasium env replaced its MjData
+        self._state = state
+        self.agents = list(self.possible_agents)
+        return self._observe(state), dict.fromkeys(self.agents, info)
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
+        state, reward, terminated, truncated, info = self.gym_env.step(self.global_action(actions))
+        self._state = state
+        agents = self.agents
+        if terminated or truncated:
+            self.agents = []
+        reward, terminated, truncated = float(reward), bool(terminated), bool(truncated)
+        return (
+            self._observe(state),
+            dict.fromkeys(agents, reward),
+            dict.fromkeys(agents, terminated),
+            dict.fromkeys(agents, truncated),
+            dict.fromkeys(agents, info),
+        )
+
+    def global_action(self, actions: dict[str, Any]) -> np.ndarray:
+        """The v5 action (float64, actuator order, clipped to the bounds) that the agents' local actions make up.
+
+        Raises ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries.
+        """
+        try:  # the common case in few numpy calls; anything unusual takes the checking path below
+            parts = [actions[agent] for agent in self.possible_agents]
+            if len(actions) != len(parts) or [(p.shape, p.dtype.kind) for p in parts] != self._action_signature:
+                raise _Unusual
+            flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
+            if not math.isfinite(flat.sum()):  # NaN and inf propagate through one cheap reduction
+                raise _Unusual
+        except (KeyError, TypeError, AttributeError, _Unusual):
+            flat = self._checked_action(actions)
+        if self._to_actuator is not None:
+            flat = flat[self._to_actuator]
+        np.maximum(flat, self._low, out=flat)  # flat is a fresh array here, so it is clipped in place
+        return np.minimum(flat, self._high, out=flat)
+
+    def _checked_action(self, actions: dict[str, Any]) -> np.ndarray:
+        """Validate every agent's action with a message naming the problem; return them concatenated."""
+        if not isinstance(actions, dict) or actions.keys() != set(self.possible_agents):
+            given = sorted(actions) if isinstance(actions, dict) else actions
+            raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
+        parts = []
+        for agent, shape in zip(self.possible_agents, self._action_shapes, strict=True):
+            action = np.asarray(actions[agent])
+            if action.shape != shape:
+                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {shape}")
+            if action.dtype.kind != "f":
+                raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
+            if not np.isfinite(action).all():
+                raise ValueError(f"action of {agent!r} contains NaN or inf: {action}")
+            parts.append(action)
+        return np.concatenate(parts, dtype=np.float64)
+
+    def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        if self.observation_mode == "full_state":
+            return {agent: state.copy() for agent in self.possible_agents}
+        if self._source_names:
+            state = np.concatenate(self._sources)
+            for start, stop, low, high in self._clips:
+                segment = state[start:stop]
+                np.clip(segment, low, high, out=segment)
+        flat = state[self._gather]
+        return {agent: flat[lo:hi] for agent, lo, hi in self._obs_slices}
+
+    def state(self) -> np.ndarray:
+        """The v5 observation of the current step (the global state)."""
+        if self._state is None:
+            raise RuntimeError("state() called before reset()")
+        return self._state.copy()
+
+    def render(self) -> np.ndarray | None:
+        return self.gym_env.render()
+
+    def close(self) -> None:
+        self.gym_env.close()
+
+
+class _Unusual(Exception):
+    """Internal: the fast action path saw something it does not handle."""
+
+
+def parallel_env(scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any) -> MaMuJoCoEnv:
+    """One copy of a multi-agent MuJoCo task (see `MaMuJoCoEnv` for the keyword arguments)."""
+    return MaMuJoCoEnv(scenario=scenario, agent_conf=agent_conf, agent_obsk=agent_obsk, **kwargs)
+
+
+def partitions() -> dict[str, list[str]]:
+    """Every scenario and its agent_conf choices."""
+    return {name: list(spec.partitions) for name, spec in SCENARIOS.items()}
+
+
+def _joint_addresses(model: mujoco.MjModel, joint: str, scenario: str) -> tuple[int, int, int]:
+    """(actuator id, qpos address, dof address) of a joint, read from the model so each node reads its own joint."""
+    joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)
+    if joint_id < 0:
+        raise ValueError(f"the {scenario} model has no joint {joint!r} (was xml_file changed?)")
+    driving = [
+        a
+        for a in range(model.nu)
+        if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and model.actuator_trnid[a, 0] == joint_id
+    ]
+    if len(driving) != 1:
+        raise ValueError(f"joint {joint!r} of {scenario} must be driven by exactly one actuator, found {driving}")
+    return driving[0], int(model.jnt_qposadr[joint_id]), int(model.jnt_dofadr[joint_id])
+
+
+def _check_local_categories(
+    categories: Sequence[Sequence[str]] | None, scenario: str, spec: Scenario, agent_obsk: int
+) -> list[list[str]]:
+    if categories is None:
+        return default_local_categories(scenario, agent_obsk)
+    valid = list(JOINT_CATEGORIES) + (list(BODY_CATEGORIES) if spec.bodies is not None else [])
+    if isinstance(categories, str) or len(categories) != agent_obsk + 1:
+        raise ValueError(
+            f"local_categories must be a list of agent_obsk + 1 = {agent_obsk + 1} lists (one per depth), "
+            f"got {categories!r}"
+        )
+    checked = []
+    for depth, level in enumerate(categories):
+        if isinstance(level, str):
+            raise ValueError(f"local_categories[{depth}] must be a list of categories, got the string {level!r}")
+        for category in level:
+            if category not in valid:
+                raise ValueError(f"unknown local category {category!r} for {scenario}; valid choices: {valid}")
+        if len(set(level)) != len(level):
+            raise ValueError(f"local_categories[{depth}] repeats a category: {list(level)}")
+        checked.append(list(level))
+    return checked
+
+
+def _check_global_categories(categories: Sequence[str] | None) -> list[str]:
+    if categories is None:
+        return default_global_categories()
+    if isinstance(categories, str):
+        raise ValueError(f"global_categories must be a list of categories, got the string {categories!r}")
+    for category in categories:
+        if category not in GLOBAL_CATEGORIES:
+            raise ValueError(f"unknown global category {category!r}; valid choices: {list(GLOBAL_CATEGORIES)}")
+    if len(set(categories)) != len(categories):
+        raise ValueError(f"global_categories repeats a category: {list(categories)}")
+    return list(categories)
+
+
+def _state_blocks(unwrapped: Any, state_dim: int) -> dict[str, tuple[int, int]]:
+    """Where each MuJoCo data array sits in the v5 observation: name -> (start, first flat element it holds).
+
+    Every v5 block is the tail of its flattened array (qpos without the skipped root coordinates, cinert[1:], ...),
+    as the v5 ``observation_structure`` sizes tell. Empty if the env does not describe a layout that adds up.
+    """
+    structure = getattr(unwrapped, "observation_structure", None)
+    if not structure:
+        return {}
+    blocks, start = {}, 0
+    for name, size in structure.items():
+        if name == "skipped_qpos" or size == 0:
+            continue
+        array = getattr(unwrapped.data, name, None)
+        if array is None or size > array.size:
+            return {}
+        blocks[name] = (start, array.size - size)
+        start += size
+    return blocks if start == state_dim else {}
+
+
+def _select_headless_gl() -> None:
+    """Offscreen rendering on a Linux machine without a display needs EGL (or OSMesa); glfw would fail there."""
+    headless = (
+        sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
+    )
+    if headless and "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = "egl"
