@@ -1,0 +1,276 @@
+"""Subprocess workers: many copies of a PettingZoo ParallelEnv stepped in parallel processes.
+
+`SubprocessBatchedEnv` is `cleandpo.vector.LoopedParallelEnv` spread over worker processes: each worker owns a
+contiguous slice of the copies and steps them one after another, while the workers run at the same time. Results,
+seeding and infos are the same as LoopedParallelEnv's for the same seeds (the main process draws every copy's seed).
+
+Processes start with "forkserver" (or "spawn"), never a plain fork, so that a parent that has imported torch or
+started threads is safe. Factories are sent with cloudpickle, so lambdas and `functools.partial` both work. A worker
+that raises sends its traceback, one that dies is noticed within a second; either way the call raises a RuntimeError
+naming the worker and its copies, instead of hanging.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import traceback
+import weakref
+from collections.abc import Callable, Sequence
+from multiprocessing.connection import Connection
+from typing import Any
+
+import cloudpickle
+import gymnasium
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from cleandpo.vector import AgentArrays, BatchedEnv, LoopedParallelEnv, StepResult
+
+_POLL_SECONDS = 1.0  # how often a waiting parent checks that a silent worker is still alive
+
+
+class WorkerError(RuntimeError):
+    """A worker process raised or died; the message carries the worker's traceback or exit code."""
+
+
+def _worker_main(conn: Connection, payload: bytes) -> None:
+    """Worker loop: build the copies, then answer reset/step/render/close requests until told to close."""
+    # Ctrl-C goes to the whole process group; the parent handles it and closes the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        envs = [fn() for fn in cloudpickle.loads(payload)]
+        first = envs[0]
+        agents = list(first.possible_agents)
+        conn.send(
+            (
+                "ok",
+                {
+                    "possible_agents": agents,
+                    "observation_spaces": {a: first.observation_space(a) for a in agents},
+                    "action_spaces": {a: first.action_space(a) for a in agents},
+                    "metadata": dict(first.metadata),
+                    "render_mode": getattr(first, "render_mode", None),
+                },
+            )
+        )
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+        conn.close()
+        return
+    last_obs: list[dict[str, Any]] = [{} for _ in envs]
+
+    def stacked_obs() -> AgentArrays:
+        return {a: np.stack([np.asarray(obs[a], dtype=np.float32) for obs in last_obs]) for a in agents}
+
+    while True:
+        try:
+            command, argument = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            break
+        try:
+            if command == "step":
+                rewards = {a: np.zeros(len(envs), dtype=np.float32) for a in agents}
+                terms = {a: np.zeros(len(envs), dtype=bool) for a in agents}
+                truncs = {a: np.zeros(len(envs), dtype=bool) for a in agents}
+                infos = []
+                for i, env in enumerate(envs):
+                    obs, reward, term, trunc, info = env.step({a: argument[a][i] for a in agents})
+                    last_obs[i] = obs
+                    for a in agents:
+                        rewards[a][i], terms[a][i], truncs[a][i] = reward[a], term[a], trunc[a]
+                    infos.append(info)
+                conn.send(("ok", (stacked_obs(), rewards, terms, truncs, infos)))
+            elif command == "reset":
+                infos = [{} for _ in envs]
+                for i, seed in argument:
+                    last_obs[i], infos[i] = envs[i].reset(seed=seed)
+                conn.send(("ok", (stacked_obs(), infos)))
+            elif command == "render":
+                conn.send(("ok", envs[0].render()))
+            elif command == "close":
+                for env in envs:
+                    env.close()
+                conn.send(("ok", None))
+                break
+            else:
+                raise ValueError(f"unknown worker command {command!r}")
+        except BaseException:
+            conn.send(("error", traceback.format_exc()))
+            break
+    conn.close()
+
+
+class _Workers:
+    """The processes and pipes, kept apart from the env so that a finalizer can shut them down without it."""
+
+    def __init__(self) -> None:
+        self.processes: list[mp.process.BaseProcess] = []
+        self.conns: list[Connection] = []
+        self.closed = False
+
+    def shutdown(self) -> None:
+        """Ask every worker to close, then make sure each has exited; safe to call more than once."""
+        if self.closed:
+            return
+        self.closed = True
+        for conn, process in zip(self.conns, self.processes, strict=True):
+            if process.is_alive():
+                try:
+                    conn.send(("close", None))
+                except (BrokenPipeError, OSError):
+                    pass
+        for conn, process in zip(self.conns, self.processes, strict=True):
+            try:
+                if process.is_alive() and conn.poll(5.0):
+                    conn.recv()
+            except (EOFError, OSError):
+                pass
+            process.join(timeout=5.0)
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=5.0)
+            conn.close()
+
+
+class SubprocessBatchedEnv(BatchedEnv):
+    """`len(env_fns)` copies of a PettingZoo ParallelEnv, stepped by `num_workers` worker processes.
+
+    Same interface and results as `LoopedParallelEnv(env_fns)`: `_reset(env_mask, seed)` resets the masked copies
+    with seeds drawn from one generator in copy order, `_step` steps all copies, infos are stacked the same way.
+    Every agent must stay in the episode until it ends together, as for LoopedParallelEnv.
+
+    Args:
+        env_fns: one factory per copy (cloudpickled to the workers, so lambdas work).
+        num_workers: worker processes (1 <= num_workers <= len(env_fns)); worker w owns a contiguous slice.
+        start_method: "forkserver" (default where available) or "spawn".
+    """
+
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], ParallelEnv]],
+        num_workers: int = 2,
+        start_method: str | None = None,
+    ):
+        if len(env_fns) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {len(env_fns)}")
+        if isinstance(num_workers, bool) or not isinstance(num_workers, int) or not 1 <= num_workers <= len(env_fns):
+            raise ValueError(f"num_workers must be an integer in [1, num_envs={len(env_fns)}], got {num_workers!r}")
+        available = [m for m in ("forkserver", "spawn") if m in mp.get_all_start_methods()]
+        if start_method is None:
+            start_method = available[0]
+        if start_method not in available:
+            raise ValueError(f"unknown start_method {start_method!r}; valid choices here: {available}")
+        self.num_envs = len(env_fns)
+        self.num_workers = num_workers
+        bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
+        self._slices = [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+        self._workers = _Workers()
+        self._finalizer = weakref.finalize(self, self._workers.shutdown)  # on garbage collection and at exit
+        self._seed_rng = np.random.default_rng()
+        self._ever_reset = np.zeros(self.num_envs, dtype=bool)
+
+        context = mp.get_context(start_method)
+        for lo, hi in self._slices:
+            parent_conn, child_conn = context.Pipe()
+            payload = cloudpickle.dumps(list(env_fns[lo:hi]))
+            process = context.Process(target=_worker_main, args=(child_conn, payload), daemon=True)
+            process.start()
+            child_conn.close()  # so that a dead worker shows as EOF on the parent's end
+            self._workers.processes.append(process)
+            self._workers.conns.append(parent_conn)
+        hello = self._receive_all()[0]
+        self.possible_agents = hello["possible_agents"]
+        self._observation_spaces = hello["observation_spaces"]
+        self._action_spaces = hello["action_spaces"]
+        self.metadata = hello["metadata"]
+        self.render_mode = hello["render_mode"]
+
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.Space:
+        return self._action_spaces[agent]
+
+    def _reset(self, env_mask: np.ndarray, seed: int | None) -> tuple[AgentArrays, dict[str, Any]]:
+        if env_mask.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
+        if not (self._ever_reset | env_mask).all():
+            raise ValueError(f"copies {np.flatnonzero(~(self._ever_reset | env_mask)).tolist()} were never reset")
+        if seed is not None:
+            self._seed_rng = np.random.default_rng(seed)
+        seeds = {int(i): int(self._seed_rng.integers(2**31 - 1)) for i in np.flatnonzero(env_mask)}
+        for w, (lo, hi) in enumerate(self._slices):
+            self._send(w, ("reset", [(i - lo, s) for i, s in seeds.items() if lo <= i < hi]))
+        replies = self._receive_all()
+        self._ever_reset |= env_mask
+        obs = self._concat([reply[0] for reply in replies])
+        infos_per_env = [info for reply in replies for info in reply[1]]
+        return obs, self._stack_infos(infos_per_env, env_mask)
+
+    def _step(self, actions: AgentArrays) -> StepResult:
+        if not self._ever_reset.all():
+            raise ValueError("reset() must be called before step()")
+        for w, (lo, hi) in enumerate(self._slices):
+            self._send(w, ("step", {a: actions[a][lo:hi] for a in self.possible_agents}))
+        replies = self._receive_all()
+        obs, rewards, terms, truncs = (self._concat([reply[k] for reply in replies]) for k in range(4))
+        infos_per_env = [info for reply in replies for info in reply[4]]
+        return obs, rewards, terms, truncs, self._stack_infos(infos_per_env, np.ones(self.num_envs, dtype=bool))
+
+    def render(self) -> np.ndarray | None:
+        """Render copy 0 (in worker 0)."""
+        self._send(0, ("render", None))
+        return self._receive(0)
+
+    def close(self) -> None:
+        self._finalizer()
+
+    @property
+    def closed(self) -> bool:
+        """True once closed, by `close`, garbage collection or a worker failure."""
+        return self._workers.closed
+
+    @property
+    def worker_pids(self) -> list[int]:
+        """Process ids of the workers (for monitoring)."""
+        return [int(process.pid) for process in self._workers.processes]
+
+    # --- plumbing ---------------------------------------------------------------------------------------------------
+
+    def _stack_infos(self, infos_per_env: list[dict], valid: np.ndarray) -> dict[str, Any]:
+        # The same stacking as LoopedParallelEnv (it only reads possible_agents), so infos match key for key.
+        return LoopedParallelEnv._stack_agent_infos(self, infos_per_env, valid)  # type: ignore[arg-type]
+
+    def _concat(self, parts: list[AgentArrays]) -> AgentArrays:
+        return {a: np.concatenate([part[a] for part in parts]) for a in self.possible_agents}
+
+    def _send(self, worker: int, message: tuple[str, Any]) -> None:
+        if self._workers.closed:
+            raise RuntimeError("SubprocessBatchedEnv is closed")
+        try:
+            self._workers.conns[worker].send(message)
+        except (BrokenPipeError, OSError):
+            self._fail(worker, "could not be reached (its pipe is closed)")
+
+    def _receive_all(self) -> list[Any]:
+        return [self._receive(w) for w in range(self.num_workers)]
+
+    def _receive(self, worker: int) -> Any:
+        conn, process = self._workers.conns[worker], self._workers.processes[worker]
+        try:
+            while not conn.poll(_POLL_SECONDS):
+                if not process.is_alive():
+                    break
+            status, payload = conn.recv()
+        except (EOFError, OSError):
+            process.join(timeout=5.0)
+            self._fail(worker, f"died with exit code {process.exitcode}")
+        if status == "error":
+            self._fail(worker, f"raised:\n{payload}")
+        return payload
+
+    def _fail(self, worker: int, what: str) -> None:
+        lo, hi = self._slices[worker]
+        self.close()
+        raise WorkerError(f"SubprocessBatchedEnv worker {worker} (copies {lo}..{hi - 1}) {what}")
