@@ -1,0 +1,522 @@
+# DPO on the MPE tasks (simple spread, line control, circle control); docs: docs/results/mpe.md
+import os
+import random
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from PIL import Image
+from torch.utils.tensorboard import SummaryWriter
+
+from cleandpo.envs import mpe
+from cleandpo.vector import VectorEnv
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (networks, action sampling and environment resets)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when available"""
+    torch_threads: int = 1
+    """CPU threads for torch; one is fastest for networks this small, above all on a shared machine"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "cleandpo"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record episodes of env copy 0 as GIFs into `videos/{run_name}` (and to wandb when tracking)"""
+    video_interval: int = 50
+    """record the next episode of copy 0 every this many iterations (from the first)"""
+    save_model: bool = False
+    """whether to save the final model into `runs/{run_name}`"""
+    log_interval: int = 10
+    """print a progress line every this many iterations"""
+
+    # Task
+    env_id: str = "simple_spread"
+    """the MPE task: `simple_spread`, `line_control` or `circle_control`"""
+    num_agents: int = 5
+    """number of agents (and of targets)"""
+    episode_length: int = 25
+    """steps until an episode is truncated (MPE tasks never terminate)"""
+    vision: float | None = None
+    """observation radius; None is the task's default (unlimited for spread, 1.0 for line and circle)"""
+    collision_penalty: float = 0.0
+    """team reward penalty per colliding agent pair, divided by the number of agents (off in the paper)"""
+    success_threshold: float = 0.05
+    """an episode is a success when every agent ends within this distance of its matched target"""
+
+    # Algorithm
+    total_timesteps: int = 2_000_000
+    """total joint environment steps of the experiment"""
+    learning_rate: float = 5e-4
+    """the learning rate of the actors' and critics' Adam optimizers"""
+    num_envs: int = 32
+    """the number of parallel environment copies"""
+    num_steps: int = 25
+    """the number of steps per copy in each rollout"""
+    anneal_lr: bool = False
+    """toggle learning rate annealing"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 1
+    """the number of mini-batches (per agent; every agent's minibatch holds only its own samples)"""
+    update_epochs: int = 15
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantage normalization (per agent)"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy bonus"""
+    max_grad_norm: float = 0.5
+    """the maximum gradient norm, clipped per agent and separately for actor and critic"""
+    hidden_size: int = 128
+    """width of the two hidden layers of every actor and critic"""
+    d_target: float = 0.01
+    """the target KL(pi_old || pi_new) per iteration that the adaptive betas steer towards"""
+    delta: float = 1.5
+    """tolerance factor: the betas change when the KL leaves [d_target / delta, d_target * delta]"""
+    omega: float = 2.0
+    """factor by which the betas are multiplied or divided"""
+    beta1_init: float = 0.01
+    """initial coefficient of the sqrt(KL) penalty"""
+    beta2_init: float = 0.01
+    """initial coefficient of the KL penalty"""
+    sqrt_penalty: bool = True
+    """keep the sqrt(KL) term; `--no-sqrt-penalty` gives the IPPO-KL ablation (beta1 = 0)"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size per agent (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size per agent (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+
+
+BETA_MIN, BETA_MAX = 1e-6, 1e6  # keeps the adaptive betas finite; far outside the range the rule visits in practice
+KL_EPS = 1e-12  # d sqrt(D)/dD is infinite at D = 0, which is every iteration's first minibatch
+
+
+def check_args(args: Args) -> None:
+    """Fail before any work, naming the bad value and the valid range."""
+    positive = ("learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm", "success_threshold")
+    for name in positive:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("delta", "omega"):
+        if not getattr(args, name) > 1:
+            raise ValueError(f"--{name} must be > 1, got {getattr(args, name)}")
+    for name in (
+        "torch_threads",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "hidden_size",
+        "log_interval",
+        "video_interval",
+        "num_agents",
+        "episode_length",
+    ):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
+        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    for name in ("ent_coef", "collision_penalty"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.vision is not None and not args.vision > 0:
+        raise ValueError(f"--vision must be > 0 (or None for the task's default), got {args.vision}")
+    if args.env_id not in mpe.TASKS:
+        raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: {', '.join(mpe.TASKS)}")
+    if args.env_id == "line_control" and args.num_agents < 2:
+        raise ValueError(f"--num-agents must be >= 2 for line_control, got {args.num_agents}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise ValueError(
+            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
+        )
+    if args.total_timesteps < batch_size:
+        raise ValueError(
+            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
+        )
+
+
+def make_env(args: Args) -> VectorEnv:
+    return VectorEnv(
+        mpe.batched_env(
+            task=args.env_id,
+            num_envs=args.num_envs,
+            num_agents=args.num_agents,
+            episode_length=args.episode_length,
+            vision=args.vision,
+            collision_penalty=args.collision_penalty,
+            success_threshold=args.success_threshold,
+            render_mode="rgb_array" if args.capture_video else None,
+        )
+    )
+
+
+class AgentLinear(nn.Module):
+    """N independent linear layers computed as one batched matmul: weight (N, in, out), input (N, batch, in)."""
+
+    def __init__(self, num_agents: int, in_features: int, out_features: int, std: float = np.sqrt(2)):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_agents, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(num_agents, out_features))
+        for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
+            torch.nn.init.orthogonal_(agent_weight.T, std)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+
+
+def agent_mlp(num_agents: int, in_features: int, hidden: int, out_features: int, head_std: float) -> nn.Sequential:
+    return nn.Sequential(
+        AgentLinear(num_agents, in_features, hidden),
+        nn.ReLU(),
+        AgentLinear(num_agents, hidden, hidden),
+        nn.ReLU(),
+        AgentLinear(num_agents, hidden, out_features, std=head_std),
+    )
+
+
+class Agents(nn.Module):
+    """Every agent's own actor and critic; no parameter is shared, the agent axis just batches the arithmetic.
+
+    Inputs are (..., N, obs) like the buffers; inside, the agent axis goes first, the layout a batched matmul reads.
+    """
+
+    def __init__(self, num_agents: int, obs_size: int, num_actions: int, hidden: int):
+        super().__init__()
+        self.critic = agent_mlp(num_agents, obs_size, hidden, 1, head_std=1.0)
+        self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
+
+    @staticmethod
+    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+        flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
+        return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._run(self.critic, obs).squeeze(-1)
+
+    def get_logprobs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities of all actions, (..., N, A): what the analytic KL needs."""
+        return torch.log_softmax(self._run(self.actor, obs), dim=-1)
+
+
+def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
+    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for p in params:
+        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
+    return norms
+
+
+def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
+    """KL(pi_old || pi_new) summed over the action axis."""
+    return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
+
+
+def dpo_policy_loss(
+    ratio: torch.Tensor, advantages: torch.Tensor, kl: torch.Tensor, beta1: torch.Tensor, beta2: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-agent DPO loss, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL. Inputs (batch, N)."""
+    num_agents = ratio.shape[-1]
+    mean_kl = kl.mean(0).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative, and sqrt of it NaN
+    surrogate = (ratio * advantages).mean(0) / num_agents
+    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
+
+
+def adapt_betas(
+    beta1: torch.Tensor, beta2: torch.Tensor, kl: torch.Tensor, d_target: float, delta: float, omega: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega."""
+    factor = torch.ones_like(kl)
+    factor[kl > d_target * delta] = omega
+    factor[kl < d_target / delta] = 1.0 / omega
+    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
+
+
+def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage."""
+    if not torch.isfinite(value).all():
+        raise FloatingPointError(
+            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
+        )
+
+
+def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
+    """Frames (H, W, 3) uint8 as a looping GIF; Pillow is all it needs (wandb's own encoder wants moviepy)."""
+    images = [Image.fromarray(frame) for frame in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    args.batch_size = int(args.num_envs * args.num_steps)
+    args.minibatch_size = int(args.batch_size // args.num_minibatches)
+    args.num_iterations = args.total_timesteps // args.batch_size
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup
+    envs = make_env(args)
+    agent_ids = envs.agents
+    num_agents = len(agent_ids)
+    obs_size = envs.single_observation_spaces[agent_ids[0]].shape[0]
+    num_actions = envs.single_action_spaces[agent_ids[0]].n
+    if args.capture_video:
+        os.makedirs(f"videos/{run_name}", exist_ok=True)
+
+    agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
+    actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
+    beta2 = torch.full((num_agents,), args.beta2_init, device=device)
+
+    # ALGO Logic: storage setup, axes (step, env, agent, ...)
+    obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
+    actions = torch.zeros((args.num_steps, args.num_envs, num_agents), dtype=torch.long, device=device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs, num_agents, num_actions), device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+        return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    next_obs_np, _ = envs.reset(seed=args.seed)
+    next_obs = to_tensor(next_obs_np)
+    next_done = torch.zeros((args.num_envs, num_agents), device=device)
+    video_frames: list[np.ndarray] | None = None  # frames of copy 0's episode being recorded, None when not recording
+    copy0_at_start = True  # copy 0 is at the first step of an episode: where a recording may begin
+    mean_return = success_rate = float("nan")
+
+    for iteration in range(1, args.num_iterations + 1):
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            for optimizer in (actor_optimizer, critic_optimizer):
+                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+        if args.capture_video and (iteration - 1) % args.video_interval == 0:
+            video_frames = []
+
+        rollout_start = time.time()
+        episode_returns, episode_lengths, episode_successes, episode_distances = [], [], [], []
+        for step in range(0, args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            dones[step] = next_done
+            if video_frames is not None and (video_frames or copy0_at_start):
+                video_frames.append(envs.env.render())
+
+            # ALGO LOGIC: action logic
+            with torch.no_grad():
+                all_logprobs = agents.get_logprobs(next_obs)
+                action = torch.distributions.Categorical(logits=all_logprobs).sample()
+                values[step] = agents.get_value(next_obs)
+            actions[step] = action
+            logprobs[step] = all_logprobs
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            action_np = action.cpu().numpy()
+            next_obs_np, reward, terminations, truncations, infos = envs.step(
+                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
+            )
+            rewards[step] = to_tensor(reward)
+            terminated, truncated = to_tensor(terminations), to_tensor(truncations)
+            if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
+                with torch.no_grad():
+                    final_values = agents.get_value(to_tensor(infos["final_obs"]))
+                rewards[step] += args.gamma * final_values * truncated * (1 - terminated)
+            next_obs, next_done = to_tensor(next_obs_np), torch.maximum(terminated, truncated)
+            done = infos["done"]
+            episode_returns += infos["episode_return"][done].tolist()
+            episode_lengths += infos["episode_length"][done].tolist()
+            episode_successes += infos["success"][done].tolist()
+            episode_distances += infos["matched_distance"][done].mean(1).tolist()
+            copy0_at_start = bool(done[0])
+            if video_frames and copy0_at_start:  # the last frame (after the final move) is lost to the auto-reset
+                video_path = f"videos/{run_name}/step_{global_step}.gif"
+                save_gif(video_frames, video_path, envs.env.metadata["render_fps"])
+                if args.track:
+                    wandb.log({"videos/episode": wandb.Video(video_path, caption=f"global_step {global_step}")})
+                video_frames = None
+
+        if episode_returns:
+            mean_return, success_rate = np.mean(episode_returns), np.mean(episode_successes)
+            writer.add_scalar("charts/episodic_return", mean_return, global_step)
+            writer.add_scalar("charts/episodic_length", np.mean(episode_lengths), global_step)
+            writer.add_scalar("charts/success_rate", success_rate, global_step)
+            writer.add_scalar("charts/matched_distance", np.mean(episode_distances), global_step)
+
+        # bootstrap value if not done
+        with torch.no_grad():
+            next_value = agents.get_value(next_obs)
+            advantages = torch.zeros_like(rewards)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch, keeping the agent axis: (batch, agent, ...)
+        b_obs = obs.reshape(-1, num_agents, obs_size)
+        b_logprobs = logprobs.reshape(-1, num_agents, num_actions)
+        b_actions = actions.reshape(-1, num_agents)
+        b_advantages = advantages.reshape(-1, num_agents)
+        b_returns = returns.reshape(-1, num_agents)
+
+        # Optimizing the policy and value network
+        update_start = time.time()
+        b_inds = np.arange(args.batch_size)
+        for _epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
+            for start in range(0, args.batch_size, args.minibatch_size):
+                mb_inds = b_inds[start : start + args.minibatch_size]
+                new_logprobs = agents.get_logprobs(b_obs[mb_inds])
+                newvalue = agents.get_value(b_obs[mb_inds])
+                mb_old_logprobs = b_logprobs[mb_inds]
+                mb_actions = b_actions[mb_inds].unsqueeze(-1)
+                logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
+                ratio = logratio.exp()
+                entropy = -(new_logprobs.exp() * new_logprobs).sum(-1)
+
+                with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    approx_kl = ((ratio - 1) - logratio).mean()
+
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
+
+                # Policy loss: DPO, per agent
+                kl = categorical_kl(mb_old_logprobs, new_logprobs)
+                pg_loss, mb_kl = dpo_policy_loss(ratio, mb_advantages, kl, beta1, beta2)
+
+                # Value loss, per agent
+                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
+
+                # agents' losses are summed: their parameters are disjoint, so each gets only its own gradient
+                entropy_loss = entropy.mean(0)
+                loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
+                check_finite("loss", loss, iteration, global_step)
+
+                actor_optimizer.zero_grad()
+                critic_optimizer.zero_grad()
+                loss.backward()
+                check_finite(
+                    "actor gradient norm",
+                    clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
+                    iteration,
+                    global_step,
+                )
+                check_finite(
+                    "critic gradient norm",
+                    clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
+                    iteration,
+                    global_step,
+                )
+                actor_optimizer.step()
+                critic_optimizer.step()
+
+        # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over the whole batch
+        with torch.no_grad():
+            iteration_kl = categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
+        check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
+        for i in range(num_agents):
+            writer.add_scalar(f"dpo/kl/agent_{i}", iteration_kl[i].item(), global_step)
+            writer.add_scalar(f"dpo/beta1/agent_{i}", beta1[i].item(), global_step)
+            writer.add_scalar(f"dpo/beta2/agent_{i}", beta2[i].item(), global_step)
+        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args.d_target, args.delta, args.omega)
+        if not args.sqrt_penalty:
+            beta1 = torch.zeros_like(beta1)
+        update_seconds = time.time() - update_start
+        sps = int(global_step / (time.time() - start_time))
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
+        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
+        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
+            print(
+                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
+                f"episodic_return={mean_return:.2f} success_rate={success_rate:.2f} "
+                f"kl={iteration_kl.mean().item():.4f} beta1={beta1.mean().item():.3g}",
+                flush=True,
+            )
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
+        checkpoint = {
+            "agents": agents.state_dict(),
+            "actor_optimizer": actor_optimizer.state_dict(),
+            "critic_optimizer": critic_optimizer.state_dict(),
+            "beta1": beta1,
+            "beta2": beta2,
+            "args": vars(args),
+            "global_step": global_step,
+        }
+        with tempfile.NamedTemporaryFile(dir=os.path.dirname(model_path), delete=False) as tmp:
+            torch.save(checkpoint, tmp)  # write then rename, so a kill never leaves a torn file
+        os.replace(tmp.name, model_path)
+        print(f"model saved to {model_path}")
+
+    print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
+    envs.close()
+    writer.close()
