@@ -4,16 +4,21 @@
 contiguous slice of the copies and steps them one after another, while the workers run at the same time. Results,
 seeding and infos are the same as LoopedParallelEnv's for the same seeds (the main process draws every copy's seed).
 
-Processes start with "forkserver" (or "spawn"), never a plain fork, so that a parent that has imported torch or
-started threads is safe. Factories are sent with cloudpickle, so lambdas and `functools.partial` both work. A worker
-that raises sends its traceback, one that dies is noticed within a second; either way the call raises a RuntimeError
-naming the worker and its copies, instead of hanging.
+Observations, rewards and done flags come back through one shared-memory buffer (each worker writes its own rows);
+only actions, seeds and infos are pickled through the pipes. Processes start with "forkserver" (or "spawn"), never a
+plain fork, so that a parent that has imported torch or started threads is safe. Factories are sent with cloudpickle,
+so lambdas and `functools.partial` both work. A worker that raises sends its traceback, one that dies is noticed
+within a second; either way the call raises a `WorkerError` (a RuntimeError) naming the worker and its copies,
+instead of hanging.
 """
 
 from __future__ import annotations
 
+import mmap
 import multiprocessing as mp
+import os
 import signal
+import tempfile
 import traceback
 import weakref
 from collections.abc import Callable, Sequence
@@ -28,14 +33,50 @@ from pettingzoo import ParallelEnv
 from cleandpo.vector import AgentArrays, BatchedEnv, LoopedParallelEnv, StepResult
 
 _POLL_SECONDS = 1.0  # how often a waiting parent checks that a silent worker is still alive
+_SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None  # tmpfs: the mapped file is plain shared memory
+_OUTPUTS = (("obs", np.float32), ("rewards", np.float32), ("terminations", np.bool_), ("truncations", np.bool_))
+
+Layout = list[tuple[str, str, int, tuple[int, ...], str]]  # (output, agent, byte offset, shape, dtype)
 
 
 class WorkerError(RuntimeError):
     """A worker process raised or died; the message carries the worker's traceback or exit code."""
 
 
+def _output_layout(agents: list[str], obs_shapes: dict[str, tuple[int, ...]], num_envs: int) -> tuple[Layout, int]:
+    """Where each per-agent output array of all copies lives in the shared buffer, and the buffer's size."""
+    layout: Layout = []
+    offset = 0
+    for output, dtype in _OUTPUTS:
+        for agent in agents:
+            shape = (num_envs, *obs_shapes[agent]) if output == "obs" else (num_envs,)
+            layout.append((output, agent, offset, shape, np.dtype(dtype).str))
+            offset += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // 8) * 8  # keep every array 8-byte aligned
+    return layout, max(offset, 8)
+
+
+def _output_views(buffer: mmap.mmap, layout: Layout) -> dict[str, dict[str, np.ndarray]]:
+    views: dict[str, dict[str, np.ndarray]] = {output: {} for output, _ in _OUTPUTS}
+    for output, agent, offset, shape, dtype in layout:
+        count = int(np.prod(shape))
+        views[output][agent] = np.frombuffer(buffer, dtype=dtype, count=count, offset=offset).reshape(shape)
+    return views
+
+
+def _map(path: str, size: int) -> mmap.mmap:
+    fd = os.open(path, os.O_RDWR)
+    try:
+        return mmap.mmap(fd, size)
+    finally:
+        os.close(fd)
+
+
 def _worker_main(conn: Connection, payload: bytes) -> None:
-    """Worker loop: build the copies, then answer reset/step/render/close requests until told to close."""
+    """Worker loop: build the copies, then answer reset/step/render/close requests until told to close.
+
+    Observations, rewards, terminations and truncations go into the shared buffer, at this worker's rows; only the
+    infos travel through the pipe.
+    """
     # Ctrl-C goes to the whole process group; the parent handles it and closes the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
@@ -54,14 +95,23 @@ def _worker_main(conn: Connection, payload: bytes) -> None:
                 },
             )
         )
+        command, (path, size, layout, first_row) = conn.recv()
+        if command != "attach":
+            raise RuntimeError(f"expected the shared buffer first, got {command!r}")
+        out = _output_views(_map(path, size), layout)
+        obs_shapes = {a: out["obs"][a].shape[1:] for a in agents}
+        conn.send(("ok", None))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         conn.close()
         return
-    last_obs: list[dict[str, Any]] = [{} for _ in envs]
 
-    def stacked_obs() -> AgentArrays:
-        return {a: np.stack([np.asarray(obs[a], dtype=np.float32) for obs in last_obs]) for a in agents}
+    def write_obs(row: int, obs: dict[str, Any]) -> None:
+        for a in agents:
+            value = np.asarray(obs[a])
+            if value.shape != obs_shapes[a]:
+                raise ValueError(f"observation of {a!r} has shape {value.shape}; its space says {obs_shapes[a]}")
+            out["obs"][a][row] = value
 
     while True:
         try:
@@ -70,22 +120,23 @@ def _worker_main(conn: Connection, payload: bytes) -> None:
             break
         try:
             if command == "step":
-                rewards = {a: np.zeros(len(envs), dtype=np.float32) for a in agents}
-                terms = {a: np.zeros(len(envs), dtype=bool) for a in agents}
-                truncs = {a: np.zeros(len(envs), dtype=bool) for a in agents}
                 infos = []
                 for i, env in enumerate(envs):
                     obs, reward, term, trunc, info = env.step({a: argument[a][i] for a in agents})
-                    last_obs[i] = obs
+                    row = first_row + i
+                    write_obs(row, obs)
                     for a in agents:
-                        rewards[a][i], terms[a][i], truncs[a][i] = reward[a], term[a], trunc[a]
+                        out["rewards"][a][row] = reward[a]
+                        out["terminations"][a][row] = term[a]
+                        out["truncations"][a][row] = trunc[a]
                     infos.append(info)
-                conn.send(("ok", (stacked_obs(), rewards, terms, truncs, infos)))
+                conn.send(("ok", infos))
             elif command == "reset":
                 infos = [{} for _ in envs]
                 for i, seed in argument:
-                    last_obs[i], infos[i] = envs[i].reset(seed=seed)
-                conn.send(("ok", (stacked_obs(), infos)))
+                    obs, infos[i] = envs[i].reset(seed=seed)
+                    write_obs(first_row + i, obs)
+                conn.send(("ok", infos))
             elif command == "render":
                 conn.send(("ok", envs[0].render()))
             elif command == "close":
@@ -185,6 +236,28 @@ class SubprocessBatchedEnv(BatchedEnv):
         self._action_spaces = hello["action_spaces"]
         self.metadata = hello["metadata"]
         self.render_mode = hello["render_mode"]
+        self._attach_outputs()
+
+    def _attach_outputs(self) -> None:
+        """Share one buffer for the per-agent outputs of all copies; each worker writes its own rows."""
+        obs_shapes = {}
+        for agent, space in self._observation_spaces.items():
+            if space.shape is None:
+                self.close()
+                raise ValueError(f"observation space {space} of {agent!r} has no array shape; cannot stack copies")
+            obs_shapes[agent] = tuple(space.shape)
+        layout, size = _output_layout(self.possible_agents, obs_shapes, self.num_envs)
+        fd, path = tempfile.mkstemp(prefix="cleandpo-workers-", dir=_SHM_DIR)
+        try:
+            os.ftruncate(fd, size)
+            os.close(fd)
+            self._buffer = _map(path, size)
+            self._out = _output_views(self._buffer, layout)
+            for w, (lo, _) in enumerate(self._slices):
+                self._send(w, ("attach", (path, size, layout, lo)))
+            self._receive_all()
+        finally:
+            os.unlink(path)  # the mappings keep the memory; nothing is left behind, even after a crash
 
     def observation_space(self, agent: str) -> gymnasium.Space:
         return self._observation_spaces[agent]
@@ -202,21 +275,19 @@ class SubprocessBatchedEnv(BatchedEnv):
         seeds = {int(i): int(self._seed_rng.integers(2**31 - 1)) for i in np.flatnonzero(env_mask)}
         for w, (lo, hi) in enumerate(self._slices):
             self._send(w, ("reset", [(i - lo, s) for i, s in seeds.items() if lo <= i < hi]))
-        replies = self._receive_all()
+        infos_per_env = [info for reply in self._receive_all() for info in reply]
         self._ever_reset |= env_mask
-        obs = self._concat([reply[0] for reply in replies])
-        infos_per_env = [info for reply in replies for info in reply[1]]
-        return obs, self._stack_infos(infos_per_env, env_mask)
+        return self._copy_out("obs"), self._stack_infos(infos_per_env, env_mask)
 
     def _step(self, actions: AgentArrays) -> StepResult:
         if not self._ever_reset.all():
             raise ValueError("reset() must be called before step()")
         for w, (lo, hi) in enumerate(self._slices):
             self._send(w, ("step", {a: actions[a][lo:hi] for a in self.possible_agents}))
-        replies = self._receive_all()
-        obs, rewards, terms, truncs = (self._concat([reply[k] for reply in replies]) for k in range(4))
-        infos_per_env = [info for reply in replies for info in reply[4]]
-        return obs, rewards, terms, truncs, self._stack_infos(infos_per_env, np.ones(self.num_envs, dtype=bool))
+        infos_per_env = [info for reply in self._receive_all() for info in reply]
+        everywhere = np.ones(self.num_envs, dtype=bool)
+        outputs = [self._copy_out(output) for output, _ in _OUTPUTS]
+        return (*outputs, self._stack_infos(infos_per_env, everywhere))  # type: ignore[return-value]
 
     def render(self) -> np.ndarray | None:
         """Render copy 0 (in worker 0)."""
@@ -242,8 +313,9 @@ class SubprocessBatchedEnv(BatchedEnv):
         # The same stacking as LoopedParallelEnv (it only reads possible_agents), so infos match key for key.
         return LoopedParallelEnv._stack_agent_infos(self, infos_per_env, valid)  # type: ignore[arg-type]
 
-    def _concat(self, parts: list[AgentArrays]) -> AgentArrays:
-        return {a: np.concatenate([part[a] for part in parts]) for a in self.possible_agents}
+    def _copy_out(self, output: str) -> AgentArrays:
+        # copies: the workers overwrite the shared arrays at the next call
+        return {a: view.copy() for a, view in self._out[output].items()}
 
     def _send(self, worker: int, message: tuple[str, Any]) -> None:
         if self._workers.closed:

@@ -123,6 +123,8 @@ def _broken_env_factory(mode: str, after: int = 3):
                     raise ZeroDivisionError("the env divided by zero at step 3")
                 if mode == "exit":
                     os._exit(7)
+                if mode == "shape":
+                    return {"a": np.zeros(3, np.float32)}, {"a": 0.0}, {"a": False}, {"a": False}, {"a": {}}
             return {"a": np.zeros(2, np.float32)}, {"a": 0.0}, {"a": False}, {"a": False}, {"a": {}}
 
     return Broken
@@ -152,6 +154,29 @@ def test_worker_death_raises_instead_of_hanging():
         sub.step(actions)
     assert time.monotonic() - start < 10
     assert sub.closed
+
+
+def test_observation_of_the_wrong_shape_raises():
+    sub = SubprocessBatchedEnv([_broken_env_factory("shape", after=1)] * 2, num_workers=1)
+    sub.reset(seed=0)
+    with pytest.raises(WorkerError, match=r"observation of 'a' has shape \(3,\); its space says \(2,\)"):
+        sub.step({"a": np.zeros((2, 1), np.float32)})
+
+
+def _shared_files() -> set[str]:
+    return {name for name in os.listdir("/dev/shm") if name.startswith("cleandpo-workers-")}
+
+
+@pytest.mark.skipif(not os.path.isdir("/dev/shm"), reason="the shared buffer lives in /dev/shm on Linux only")
+def test_no_shared_memory_is_left_behind():
+    before = _shared_files()
+    sub = SubprocessBatchedEnv([_broken_env_factory("exit")] * 2, num_workers=2)
+    assert _shared_files() == before, "the buffer's name is removed once the workers have mapped it"
+    sub.reset(seed=0)
+    with pytest.raises(WorkerError):
+        for _ in range(3):
+            sub.step({"a": np.zeros((2, 1), np.float32)})
+    assert _shared_files() == before
 
 
 def test_failing_factory_raises_at_construction():
