@@ -53,12 +53,12 @@ class Args:
     """number of actions of each agent in the generated game"""
 
     # Algorithm
-    total_timesteps: int = 1_000_000
+    total_timesteps: int = 500_000
     """total joint environment steps of the experiment"""
     learning_rate: float = 5e-4
     """the learning rate of the actors' and critics' Adam optimizers"""
-    num_envs: int = 64
-    """the number of parallel game copies"""
+    num_envs: int = 16
+    """the number of parallel game copies (16 episodes per iteration: more, smaller iterations learn faster here)"""
     num_steps: int = 100
     """the number of steps per copy in each rollout"""
     anneal_lr: bool = False
@@ -112,6 +112,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
     if args.ent_coef < 0:
         raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
+    if args.game_path is not None and not os.path.isfile(args.game_path):
+        raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
     batch_size = args.num_envs * args.num_steps

@@ -106,6 +106,8 @@ def check_args(args: Args) -> None:
             raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
     if args.eval_frequency < args.num_envs:
         raise ValueError(f"--eval-frequency {args.eval_frequency} must be >= --num-envs {args.num_envs}")
+    if args.game_path is not None and not os.path.isfile(args.game_path):
+        raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
     if args.total_timesteps <= args.learning_starts:

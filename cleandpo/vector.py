@@ -104,7 +104,7 @@ class BatchedEnv(abc.ABC):
         return self._reset(np.asarray(env_mask, dtype=bool), seed)
 
     def step(self, actions: dict[str, Any]) -> StepResult:
-        """Step all copies; returns (obs, rewards, terminations, truncations, infos), each per agent of shape (E, ...)."""
+        """Step all copies: (obs, rewards, terminations, truncations, infos), each per agent of shape (E, ...)."""
         spaces = {agent: self.action_space(agent) for agent in self.possible_agents}
         return self._step(check_actions(actions, spaces, self.num_envs))
 
@@ -112,7 +112,7 @@ class BatchedEnv(abc.ABC):
         """Render copy 0 (only where the env supports a render mode)."""
         return None
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - most envs hold nothing to release
         """Release resources."""
 
 
@@ -246,7 +246,9 @@ class LoopedParallelEnv(BatchedEnv):
             elif np.isscalar(value) or isinstance(value, np.ndarray):
                 first_agent = self.possible_agents[0]
                 fill = np.zeros_like(np.asarray(value))
-                stacked[key] = np.stack([np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env])
+                stacked[key] = np.stack(
+                    [np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env]
+                )
         return stacked
 
     def render(self):

@@ -203,3 +203,18 @@ def test_dpo_rejects_bad_arguments(field, value, message):
     setattr(args, field, value)
     with pytest.raises(ValueError, match=message.replace("(", "\\(")):
         dpo.check_args(args)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("clip_coef", -0.1, "--clip-coef must be > 0"),
+        ("update_epochs", 0, "--update-epochs must be >= 1"),
+        ("gamma", 1.5, "--gamma and --gae-lambda must be in [0, 1]"),
+    ],
+)
+def test_ippo_rejects_bad_arguments(field, value, message):
+    args = ippo.Args()
+    setattr(args, field, value)
+    with pytest.raises(ValueError, match=message.replace("[", "\\[")):
+        ippo.check_args(args)

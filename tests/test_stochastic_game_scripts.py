@@ -1,0 +1,162 @@
+"""The stochastic-game scripts end to end: copied out of the repository, tracked offline, learning, deterministic."""
+
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from cleandpo.envs.stochastic_game import StochasticGame
+
+ALGOS = Path(__file__).resolve().parents[1] / "algos"
+TINY_GAME = ["--num-states", "5", "--num-agents", "2", "--num-actions", "3"]
+TINY_RUN = {
+    "dpo_stochastic_game": ["--num-envs", "4", "--num-steps", "5", "--total-timesteps", "60", "--update-epochs", "2"],
+    "ippo_stochastic_game": ["--num-envs", "4", "--num-steps", "5", "--total-timesteps", "60", "--update-epochs", "2"],
+    "iql_stochastic_game": [
+        "--num-envs",
+        "4",
+        "--total-timesteps",
+        "200",
+        "--learning-starts",
+        "100",
+        "--batch-size",
+        "8",
+        "--eval-frequency",
+        "40",
+        "--buffer-size",
+        "500",
+    ],
+}
+COMMON_TAGS = {
+    "charts/true_return",
+    "charts/optimal_return",
+    "charts/normalized_score",
+    "charts/monotonic_fraction",
+    "charts/SPS",
+    "charts/episodic_return",
+    "charts/episodic_length",
+}
+EXPECTED_TAGS = {
+    "dpo_stochastic_game": COMMON_TAGS
+    | {
+        "losses/value_loss",
+        "losses/policy_loss",
+        "losses/entropy",
+        "losses/approx_kl",
+        "dpo/kl/agent_0",
+        "dpo/kl/agent_1",
+        "dpo/beta1/agent_0",
+        "dpo/beta1/agent_1",
+        "dpo/beta2/agent_0",
+        "dpo/beta2/agent_1",
+    },
+    "ippo_stochastic_game": COMMON_TAGS
+    | {"losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac"},
+    "iql_stochastic_game": COMMON_TAGS | {"losses/td_loss", "losses/q_values", "charts/epsilon"},
+}
+
+
+def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False, env: dict | None = None):
+    """Run a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
+    path = ALGOS / f"{script}.py"
+    if copy_out:
+        path = Path(shutil.copy(path, cwd / path.name))
+    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true", **(env or {})}
+    return subprocess.run(
+        [sys.executable, str(path), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=300
+    )
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
+    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+
+
+@pytest.mark.parametrize("script", sorted(TINY_RUN))
+def test_script_copied_out_runs_tracked_offline(script, tmp_path):
+    result = run_script(script, [*TINY_GAME, *TINY_RUN[script], "--track", "--save-model"], tmp_path, copy_out=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "final" in result.stdout and "optimal" in result.stdout
+    logged = scalars(tmp_path)
+    assert EXPECTED_TAGS[script] <= set(logged), EXPECTED_TAGS[script] - set(logged)
+    assert all(np.isfinite(v) for values in logged.values() for _, v in values)
+    assert list((tmp_path / "wandb").glob("offline-run-*")), "wandb offline run folder missing"
+    (model,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    checkpoint = torch.load(model, weights_only=False)
+    assert checkpoint["global_step"] > 0 and checkpoint["args"]["num_agents"] == 2
+
+
+def test_ippo_kl_is_dpo_without_the_sqrt_term(tmp_path):
+    result = run_script(
+        "dpo_stochastic_game", [*TINY_GAME, *TINY_RUN["dpo_stochastic_game"], "--no-sqrt-penalty"], tmp_path
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    logged = scalars(tmp_path)
+    assert all(v == 0.0 for _, v in logged["dpo/beta1/agent_0"])
+    assert all(v > 0.0 for _, v in logged["dpo/beta2/agent_0"])
+
+
+def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tmp_path):
+    args = [*TINY_GAME, "--num-envs", "4", "--num-steps", "10", "--total-timesteps", "200"]
+    logs = []
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        (tmp_path / name).mkdir()
+        result = run_script("dpo_stochastic_game", [*args, "--seed", seed], tmp_path / name)
+        assert result.returncode == 0, result.stderr[-3000:]
+        logs.append({tag: values for tag, values in scalars(tmp_path / name).items() if tag != "charts/SPS"})
+    assert logs[0] == logs[1]
+    assert logs[0]["charts/true_return"] != logs[2]["charts/true_return"]
+
+
+@pytest.mark.parametrize(
+    ("script", "args", "message"),
+    [
+        ("dpo_stochastic_game", ["--d-target", "0"], "--d-target must be > 0, got 0.0"),
+        ("iql_stochastic_game", ["--learning-starts", "2000000"], "must exceed --learning-starts"),
+        (
+            "ippo_stochastic_game",
+            ["--game-path", "/nonexistent/game.npz"],
+            "--game-path '/nonexistent/game.npz' is not",
+        ),
+    ],
+)
+def test_bad_arguments_fail_before_any_work(script, args, message, tmp_path):
+    result = run_script(script, args, tmp_path)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_dpo_learns_a_small_game_beyond_random_and_no_op(tmp_path):
+    """About 20 s: DPO on a 10-state, 3-agent game reaches a normalised score random and an idle learner cannot."""
+    game_args = ["--num-states", "10", "--num-agents", "3", "--num-actions", "5", "--game-seed", "0"]
+    result = run_script(
+        "dpo_stochastic_game",
+        [*game_args, "--num-envs", "16", "--num-steps", "50", "--total-timesteps", "24000", "--seed", "1"],
+        tmp_path,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    final_score = scalars(tmp_path)["charts/normalized_score"][-1][1]
+
+    # a learner that never updates keeps its initial policy; random is 0 by definition of the score
+    spec = importlib.util.spec_from_file_location("dpo_sg", ALGOS / "dpo_stochastic_game.py")
+    dpo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(dpo)
+    game = StochasticGame.generate(seed=0, num_states=10, num_agents=3, num_actions=5)
+    torch.manual_seed(1)
+    idle = dpo.Agents(3, 10, 5, hidden=128)
+    idle_return = game.policy_return(dpo.policy_table(idle, 10, 3, torch.device("cpu")))
+    optimum, random_return = game.optimal_return()[0], game.random_return()
+    idle_score = (idle_return - random_return) / (optimum - random_return)
+    assert abs(idle_score) < 0.05
+    assert final_score > 0.5, f"DPO reached only {final_score:.3f} of the optimum"
