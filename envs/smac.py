@@ -1,0 +1,651 @@
+"""StarCraft-style micromanagement (the DPO paper's SMAC tasks) behind one PettingZoo / `BatchedEnv` contract.
+
+Two backends give the same interface:
+
+- ``"sc2"``: oxwhirl/smac's `StarCraft2Env` driving the real StarCraft II game (one game process per copy, stepped in a
+  loop). Needs SMAC from its git repository, the StarCraft II Linux binary (4.10 in the paper) and the SMAC maps.
+- ``"smax"``: JaxMARL's SMAX, a JAX re-implementation of SMAC-style combat against a heuristic enemy. All copies are
+  vmapped and advanced by one jitted call. Runs on CPU without StarCraft II; its numbers are NOT comparable to SC2's.
+
+``backend="auto"`` takes sc2 when a usable install is found and smax otherwise, and prints which it took.
+
+The contract (both backends; docs/envs/smac.md has the full text):
+
+- agents ``agent_0 .. agent_{n-1}`` (the allied units); observations float32 ``(obs_dim,)`` per agent;
+- per-agent info ``action_mask`` (bool, ``(n_actions,)``) and ``alive`` describing the returned observation;
+- per-env info ``battle_won``: the episode ended with every enemy dead and an ally alive;
+- ``state()``: the global state ``(num_envs, state_dim)``; the reward is the shared team reward;
+- a dead agent stays in the episode until it ends; its mask allows exactly one action (`dead_action`: SMAX's stop,
+  SC2's no-op), so policy ratios and KL stay defined; `alive` lets learners leave dead agents out of their losses;
+- actions the mask forbids raise a ValueError (SMAC itself asserts on them) unless ``check_action_mask=False``;
+- the time limit is a truncation; a battle decided (either side wiped out) is a termination.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import importlib.util
+import inspect
+import io
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult
+
+BACKENDS = ("auto", "smax", "sc2")
+SMAX_INSTALL = 'pip install "jax>=0.4.25" flax chex jaxtyping && pip install --no-deps jaxmarl==0.2.0'
+SMAC_INSTALL = "pip install git+https://github.com/oxwhirl/smac.git"
+SC2_DOWNLOAD = "https://blzdistsc2-a.akamaihd.net/Linux/SC2.4.10.zip"
+SMAC_MAPS_DOWNLOAD = "https://github.com/oxwhirl/smac/releases/download/v0.1-beta1/SMAC_Maps.zip"
+SMAC_MAPS_WITH_MEDIVACS = ("MMM", "MMM2")
+
+
+class StarCraft2NotFoundError(RuntimeError):
+    """The sc2 backend was asked for, but SMAC, StarCraft II or the SMAC maps are missing."""
+
+
+# --- detecting a real SMAC install ----------------------------------------------------------------------------------
+
+
+def sc2_path() -> Path:
+    """Where pysc2 looks for StarCraft II on Linux: ``$SC2PATH``, else ``~/StarCraftII``."""
+    return Path(os.environ.get("SC2PATH", "~/StarCraftII")).expanduser()
+
+
+def _smac_problem() -> str | None:
+    """Why oxwhirl/smac cannot be imported, or None when it can."""
+    try:
+        top = importlib.util.find_spec("smac")
+    except (ImportError, ValueError):
+        top = None
+    if top is None:
+        return f"the SMAC Python package is not installed ({SMAC_INSTALL})"
+    try:
+        has_env = importlib.util.find_spec("smac.env") is not None
+    except Exception as error:  # a broken third-party package may raise anything on import
+        return f"importing the installed `smac` package failed: {type(error).__name__}: {error}"
+    if not has_env:
+        return (
+            f"the installed `smac` package ({top.origin}) is not oxwhirl/smac: the PyPI package named `smac` is an "
+            f"unrelated hyperparameter optimiser (SMAC3); uninstall it and run {SMAC_INSTALL}"
+        )
+    try:
+        importlib.import_module("smac.env")
+    except Exception as error:
+        return f"`import smac.env` failed: {type(error).__name__}: {error}"
+    return None
+
+
+def sc2_problems(map_name: str | None = None) -> list[str]:
+    """Everything that keeps the sc2 backend from running `map_name` here; empty when a real install is found.
+
+    Checks the StarCraft II binary (``$SC2PATH/Versions/Base*/SC2_x64``), the SMAC map file
+    (``$SC2PATH/Maps/SMAC_Maps/<map>.SC2Map``) and that ``smac`` is oxwhirl/smac (not PyPI's optimiser).
+    """
+    problems = []
+    root = sc2_path()
+    if not any((root / "Versions").glob("Base*/SC2_x64")):
+        problems.append(
+            f"StarCraft II was not found: no {root}/Versions/Base*/SC2_x64 (install the Linux package, version 4.10 "
+            f"for the paper's numbers, from {SC2_DOWNLOAD}, and point SC2PATH at it)"
+        )
+    if map_name is not None:
+        map_file = root / "Maps" / "SMAC_Maps" / f"{map_name}.SC2Map"
+        if not map_file.is_file():
+            problems.append(f"the SMAC map file {map_file} is missing (unzip {SMAC_MAPS_DOWNLOAD} into {root}/Maps)")
+    smac_problem = _smac_problem()
+    if smac_problem is not None:
+        problems.append(smac_problem)
+    return problems
+
+
+def _sc2_help(problems: list[str]) -> str:
+    lines = "\n".join(f"  - {p}" for p in problems)
+    return (
+        f"the sc2 backend (real StarCraft II through oxwhirl/smac) cannot run here:\n{lines}\n"
+        f"To install it: (1) {SMAC_INSTALL}  (SMAC is not on PyPI; the PyPI package named `smac` is an unrelated "
+        f"optimiser); (2) the StarCraft II Linux package {SC2_DOWNLOAD} (the zip password is 'iagreetotheeula', "
+        f"accepting Blizzard's AI and machine learning licence) unzipped to ~/StarCraftII or to $SC2PATH; "
+        f"(3) the SMAC maps {SMAC_MAPS_DOWNLOAD} unzipped into $SC2PATH/Maps. Without StarCraft II, use "
+        f"backend='smax' (JaxMARL's SMAX; its results are not comparable to SC2's). See docs/envs/smac.md."
+    )
+
+
+# --- the shared contract --------------------------------------------------------------------------------------------
+
+
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_backend_kwargs(backend_kwargs: dict[str, Any], valid: set[str], managed: dict[str, str], what: str) -> None:
+    """Reject keyword arguments the backend does not take, or that this wrapper sets itself."""
+    for key in backend_kwargs:
+        if key in managed:
+            raise ValueError(f"{key!r} is set by cleandpo.envs.smac ({managed[key]}); do not pass it")
+        if key not in valid:
+            raise ValueError(f"unknown keyword argument {key!r} for {what}; valid: {sorted(valid - set(managed))}")
+
+
+class SMACEnvBase(BatchedEnv):
+    """What both backends share: spaces, the action-mask check, the per-agent arrays and the infos."""
+
+    backend: str
+    map_name: str
+    dead_action: int
+    action_meanings: list[str]
+    episode_limit: int
+
+    def _setup(self, num_envs: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> None:
+        self.num_envs = num_envs
+        self.n_agents = n_agents
+        self.n_actions = n_actions
+        self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
+        self._agent_set = set(self.possible_agents)
+        # SMAX's and SMAC's observation features are normalised to [-1, 1] (SMAC's own PettingZoo wrapper says so)
+        self._observation_space = gymnasium.spaces.Box(-1.0, 1.0, (obs_dim,), dtype=np.float32)
+        self._action_space = gymnasium.spaces.Discrete(n_actions)
+        self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float32)
+        self.metadata = {"name": f"{self.backend}_{self.map_name}", "render_modes": []}
+        self.render_mode = None
+        self._obs = np.zeros((num_envs, n_agents, obs_dim), dtype=np.float32)
+        self._state = np.zeros((num_envs, state_dim), dtype=np.float32)
+        self._mask = np.zeros((num_envs, n_agents, n_actions), dtype=bool)
+        self._alive = np.zeros((num_envs, n_agents), dtype=bool)
+        # copies with an episode under way; stepping any other copy would advance a finished or empty game
+        self._running = np.zeros(num_envs, dtype=bool)
+
+    @property
+    def obs_dim(self) -> int:
+        return self._observation_space.shape[0]
+
+    @property
+    def state_dim(self) -> int:
+        return self.state_space.shape[0]
+
+    def observation_space(self, agent: str) -> gymnasium.Space:
+        self._check_agent(agent)
+        return self._observation_space
+
+    def action_space(self, agent: str) -> gymnasium.Space:
+        self._check_agent(agent)
+        return self._action_space
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self._agent_set:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
+
+    def state(self) -> np.ndarray:
+        """Global state of every copy, ``(num_envs, state_dim)``: for centralised critics, never for the actors."""
+        return self._state.copy()
+
+    def _joint_actions(self, actions: AgentArrays) -> np.ndarray:
+        """Actions as ``(num_envs, n_agents)``, refusing copies without a running episode and masked-out actions."""
+        if not self._running.all():
+            idle = np.flatnonzero(~self._running).tolist()
+            raise RuntimeError(
+                f"env copies {idle} have no running episode (finished, or never reset); reset them first "
+                "(VectorEnv does this automatically)"
+            )
+        joint = np.stack([actions[a] for a in self.possible_agents], axis=1)
+        if self.check_action_mask:
+            legal = np.take_along_axis(self._mask, joint[:, :, None], axis=2)[:, :, 0]
+            if not legal.all():
+                env, i = (int(x) for x in np.argwhere(~legal)[0])
+                action = int(joint[env, i])
+                allowed = np.flatnonzero(self._mask[env, i]).tolist()
+                dead = "" if self._alive[env, i] else f" (the agent is dead: its only action is {self.dead_action})"
+                raise ValueError(
+                    f"action {action} ({self.action_meanings[action]}) of {self.possible_agents[i]!r} in env copy "
+                    f"{env} is forbidden by its action_mask; allowed: {allowed}{dead}"
+                )
+        return joint
+
+    def _agent_obs(self) -> AgentArrays:
+        return {a: np.ascontiguousarray(self._obs[:, i]) for i, a in enumerate(self.possible_agents)}
+
+    def _infos(self, battle_won: np.ndarray) -> dict[str, Any]:
+        return {
+            "action_mask": {a: self._mask[:, i].copy() for i, a in enumerate(self.possible_agents)},
+            "alive": {a: self._alive[:, i].copy() for i, a in enumerate(self.possible_agents)},
+            "battle_won": battle_won,
+        }
+
+    def _step_result(
+        self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, won: np.ndarray
+    ) -> StepResult:
+        self._running &= ~(terminated | truncated)
+        reward = reward.astype(np.float32)
+        agents = self.possible_agents
+        return (
+            self._agent_obs(),
+            {a: reward for a in agents},  # the shared team reward
+            {a: terminated.copy() for a in agents},
+            {a: truncated.copy() for a in agents},
+            self._infos(won),
+        )
+
+
+# --- backend "smax": JaxMARL's SMAX, every copy in one jitted call ----------------------------------------------------
+
+
+def _import_smax():
+    """Import JaxMARL's SMAX package, keeping the process's stdout and stderr as they were.
+
+    jaxmarl prints banner lines on import, and its MABrax module (imported with every JaxMARL environment) sets
+    ``sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__``, which would silently undo any redirection in place
+    (pytest's capture, a logger's). So the import runs with all four streams pointed at a buffer, then restores them.
+    """
+    if "jaxmarl.environments.smax" in sys.modules:
+        return sys.modules["jaxmarl.environments.smax"]
+    if importlib.util.find_spec("jaxmarl") is None:
+        raise ImportError(f"backend='smax' needs JaxMARL and JAX (CPU is enough): {SMAX_INSTALL}")
+    saved = sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__
+    sink = io.StringIO()
+    sys.stdout = sys.stderr = sys.__stdout__ = sys.__stderr__ = sink
+    try:
+        return importlib.import_module("jaxmarl.environments.smax")
+    finally:
+        sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__ = saved
+
+
+def smax_maps() -> list[str]:
+    """Map names SMAX's registry provides (needs jaxmarl)."""
+    _import_smax()
+    return sorted(importlib.import_module("jaxmarl.environments.smax.smax_env").MAP_NAME_TO_SCENARIO)
+
+
+# SMAX's own time limit is switched off (this many steps) so that ours, a traced argument, applies: changing the
+# episode limit then needs no recompilation.
+_NO_SMAX_LIMIT = 2**30
+_SMAX_MANAGED = {
+    "scenario": "from map_name",
+    "num_allies": "from map_name",
+    "num_enemies": "from map_name",
+    "max_steps": "use episode_limit",
+    "action_type": "the contract is discrete actions with masks",
+}
+
+
+class _SMAXCore:
+    """One SMAX configuration and its jitted batch functions; shared by every env with that configuration."""
+
+    def __init__(self, map_name: str, smax_kwargs: dict[str, Any]):
+        import jax
+        import jax.numpy as jnp
+
+        smax = _import_smax()
+        env = smax.HeuristicEnemySMAX(
+            scenario=smax.map_name_to_scenario(map_name), max_steps=_NO_SMAX_LIMIT, **smax_kwargs
+        )
+        self.env = env
+        self.names = list(env.agents)  # SMAX's ally names, ally_0 ..
+        self.n_allies = env.num_allies
+        self.n_enemies = env.num_enemies
+        self.n_actions = env.action_spaces[self.names[0]].n
+        self.obs_dim = env.obs_size
+        self.state_dim = env.state_size
+        self.num_movement_actions = env.num_movement_actions
+        n = self.n_allies
+
+        def pack(obs, state):
+            avail = env.get_avail_actions(state)
+            return (
+                jnp.stack([obs[a] for a in self.names]).astype(jnp.float32),
+                obs["world_state"].astype(jnp.float32),
+                jnp.stack([avail[a] for a in self.names]).astype(bool),
+                state.state.unit_alive[:n],
+            )
+
+        def reset_one(key):
+            key, sub = jax.random.split(key)
+            obs, state = env.reset(sub)
+            return key, state, pack(obs, state)
+
+        def step_one(key, state, actions, limit):
+            key, sub = jax.random.split(key)
+            obs, state, rewards, _, _ = env.step_env(sub, state, {a: actions[i] for i, a in enumerate(self.names)})
+            alive = state.state.unit_alive
+            allies_wiped, enemies_wiped = ~alive[:n].any(), ~alive[n:].any()
+            terminated = allies_wiped | enemies_wiped
+            truncated = ~terminated & (state.state.step >= limit)
+            # SMAX counts mutual destruction as a draw (no win bonus); so do we
+            won = enemies_wiped & ~allies_wiped
+            return key, state, pack(obs, state), rewards[self.names[0]], terminated, truncated, won
+
+        def reset_batch(keys, states, env_mask):
+            new_keys, new_states, out = jax.vmap(reset_one)(keys)
+
+            def pick(new, old):
+                return jnp.where(env_mask.reshape(env_mask.shape + (1,) * (new.ndim - 1)), new, old)
+
+            return pick(new_keys, keys), jax.tree.map(pick, new_states, states), out
+
+        self._reset_one = reset_one
+        self.reset = jax.jit(reset_batch)
+        self.step = jax.jit(jax.vmap(step_one, in_axes=(0, 0, 0, None)))
+        # copy i's key depends only on (seed, i), so copy 0 of a batch replays the single-copy environment
+        self.copy_keys = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(None, 0)))
+
+    def empty_states(self, keys):
+        """Zero-filled states of the right structure (placeholders until the first reset)."""
+        import jax
+        import jax.numpy as jnp
+
+        _, states, _ = jax.eval_shape(jax.vmap(self._reset_one), keys)
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), states)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_core(map_name: str, frozen_kwargs: tuple) -> _SMAXCore:
+    return _SMAXCore(map_name, dict(frozen_kwargs))
+
+
+def _smax_core(map_name: str, smax_kwargs: dict[str, Any]) -> _SMAXCore:
+    try:
+        frozen = tuple(sorted(smax_kwargs.items()))
+        hash(frozen)
+    except TypeError:  # unhashable values (e.g. unit-stat arrays): build uncached
+        return _SMAXCore(map_name, smax_kwargs)
+    return _cached_core(map_name, frozen)
+
+
+def _check_smax_map(map_name: str) -> None:
+    valid = smax_maps()
+    if map_name in valid:
+        return
+    if map_name in SMAC_MAPS_WITH_MEDIVACS:
+        raise ValueError(
+            f"map {map_name!r} is not available on backend 'smax': SMAX has no medivacs (healer units), so it has no "
+            f"MMM maps; use backend='sc2' with StarCraft II installed. SMAX maps: {valid}"
+        )
+    raise ValueError(f"SMAX has no map {map_name!r}; valid SMAX maps: {valid} (other SMAC maps need backend='sc2')")
+
+
+class SMAXEnv(SMACEnvBase):
+    """`num_envs` copies of a SMAX map (allies are the agents, enemies play SMAX's heuristic), vmapped and jitted.
+
+    Actions: 0 move north, 1 move east, 2 move south, 3 move west, 4 stop, 5 + j attack enemy j. SMAX has no no-op: a
+    dead agent's only action is stop (4). The reward is SMAX's ally team reward: the fraction of the enemy team's
+    total health removed this step plus ``won_battle_bonus`` (1.0) on a win, so an episode's return is at most 2.
+    """
+
+    backend = "smax"
+    dead_action = 4
+
+    def __init__(
+        self,
+        map_name: str = "3s5z",
+        num_envs: int = 1,
+        seed: int | None = None,
+        episode_limit: int | None = None,
+        check_action_mask: bool = True,
+        render_mode: str | None = None,
+        **smax_kwargs: Any,
+    ):
+        import jax
+        import jax.numpy as jnp
+
+        num_envs = _check_int("num_envs", num_envs, 1)
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (SMAX rendering is not wrapped), got {render_mode!r}")
+        smax = _import_smax()
+        _check_smax_map(map_name)
+        valid = set(inspect.signature(smax.SMAX.__init__).parameters) | {"enemy_shoots", "attack_mode"}
+        _check_backend_kwargs(smax_kwargs, valid - {"self"}, _SMAX_MANAGED, "SMAX (HeuristicEnemySMAX)")
+        default_limit = inspect.signature(smax.SMAX.__init__).parameters["max_steps"].default
+        self.episode_limit = default_limit if episode_limit is None else _check_int("episode_limit", episode_limit, 1)
+        self.map_name = map_name
+        self.check_action_mask = bool(check_action_mask)
+        self._core = _smax_core(map_name, smax_kwargs)
+        core = self._core
+        self.n_enemies = core.n_enemies
+        self.action_meanings = ["move_north", "move_east", "move_south", "move_west", "stop"] + [
+            f"attack_enemy_{j}" for j in range(core.n_enemies)
+        ]
+        self._setup(num_envs, core.n_allies, core.n_actions, core.obs_dim, core.state_dim)
+        self._jnp = jnp
+        self._jax = jax
+        self._copy_index = jnp.arange(num_envs)
+        self._keys = self._seed_keys(np.random.SeedSequence().entropy if seed is None else seed)
+        self._states = core.empty_states(self._keys)
+        self._limit = jnp.int32(self.episode_limit)
+
+    def _seed_keys(self, seed: int):
+        # SeedSequence takes any non-negative integer; jax.random.PRNGKey would silently truncate seeds >= 2**32
+        base = np.random.SeedSequence(_check_int("seed", seed, 0)).generate_state(2).astype(np.uint32)
+        return self._core.copy_keys(self._jnp.asarray(base), self._copy_index)
+
+    def _reset(self, env_mask: np.ndarray, seed: int | None):
+        if env_mask.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
+        if seed is not None:
+            self._keys = self._seed_keys(seed)
+        self._keys, self._states, out = self._core.reset(self._keys, self._states, self._jnp.asarray(env_mask))
+        obs, state, mask, alive = self._jax.device_get(out)
+        rows = env_mask
+        self._obs[rows], self._state[rows], self._mask[rows], self._alive[rows] = (
+            obs[rows],
+            state[rows],
+            mask[rows],
+            alive[rows],
+        )
+        self._running |= env_mask
+        return self._agent_obs(), self._infos(np.zeros(self.num_envs, dtype=bool))
+
+    def _step(self, actions: AgentArrays) -> StepResult:
+        joint = self._joint_actions(actions).astype(np.int32)
+        self._keys, self._states, out, reward, terminated, truncated, won = self._core.step(
+            self._keys, self._states, self._jnp.asarray(joint), self._limit
+        )
+        (obs, state, mask, alive), reward, terminated, truncated, won = self._jax.device_get(
+            (out, reward, terminated, truncated, won)
+        )
+        self._obs[:], self._state[:], self._mask[:], self._alive[:] = obs, state, mask, alive
+        return self._step_result(np.asarray(reward), np.asarray(terminated), np.asarray(truncated), np.asarray(won))
+
+
+# --- backend "sc2": oxwhirl/smac's StarCraft2Env, one game per copy -------------------------------------------------
+
+_SC2_MANAGED = {
+    "map_name": "pass map_name to the factory",
+    "seed": "pass seed to the factory or to reset()",
+    "continuing_episode": "always True here, so SMAC reports the time limit as info['episode_limit']",
+}
+
+
+def _copy_seeds(seed: int, num_envs: int) -> list[int]:
+    """Per-copy game seeds; copy i's depends only on (seed, i)."""
+    seed = _check_int("seed", seed, 0)
+    return [int(c.generate_state(1)[0] & 0x7FFFFFFF) for c in np.random.SeedSequence(seed).spawn(num_envs)]
+
+
+class SC2Env(SMACEnvBase):
+    """`num_envs` StarCraft II games through oxwhirl/smac's `StarCraft2Env`, stepped one after another.
+
+    Actions (SMAC's): 0 no-op (dead agents only), 1 stop, 2 north, 3 south, 4 east, 5 west, 6 + j attack enemy j
+    (MMM medivacs: heal ally j). `alive` is read off SMAC's mask (only dead agents may no-op). Each copy runs its own
+    game process; a new seed restarts that copy's game, and SC2 itself is only partly deterministic under a seed.
+    """
+
+    backend = "sc2"
+    dead_action = 0
+
+    def __init__(
+        self,
+        map_name: str = "3s5z",
+        num_envs: int = 1,
+        seed: int | None = None,
+        episode_limit: int | None = None,
+        check_action_mask: bool = True,
+        render_mode: str | None = None,
+        **sc2_kwargs: Any,
+    ):
+        num_envs = _check_int("num_envs", num_envs, 1)
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (StarCraft II rendering is not wrapped), got {render_mode!r}")
+        smac_problem = _smac_problem()
+        if smac_problem is not None:
+            raise StarCraft2NotFoundError(_sc2_help([smac_problem]))
+        starcraft2_env = importlib.import_module("smac.env").StarCraft2Env
+        registry = self._map_registry()
+        if registry is not None and map_name not in registry:
+            raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
+        problems = sc2_problems(map_name)
+        if problems:
+            raise StarCraft2NotFoundError(_sc2_help(problems))
+        valid = set(inspect.signature(starcraft2_env.__init__).parameters) - {"self"}
+        _check_backend_kwargs(sc2_kwargs, valid, _SC2_MANAGED, "SMAC's StarCraft2Env")
+        self.map_name = map_name
+        self.check_action_mask = bool(check_action_mask)
+        self._make = functools.partial(starcraft2_env, map_name=map_name, continuing_episode=True, **sc2_kwargs)
+        seeds = [None] * num_envs if seed is None else _copy_seeds(seed, num_envs)
+        self._envs = [self._make(seed=s) for s in seeds]
+        self._pending_seeds: list[int | None] = [None] * num_envs
+        info = self._envs[0].get_env_info()
+        if episode_limit is not None:
+            episode_limit = _check_int("episode_limit", episode_limit, 1)
+            for env in self._envs:
+                env.episode_limit = episode_limit  # StarCraft2Env reads this attribute at every step
+        self.episode_limit = int(info["episode_limit"]) if episode_limit is None else episode_limit
+        self.n_enemies = int(self._envs[0].n_enemies)
+        target = "attack_or_heal" if map_name in SMAC_MAPS_WITH_MEDIVACS else "attack"
+        self.action_meanings = ["no_op", "stop", "move_north", "move_south", "move_east", "move_west"] + [
+            f"{target}_{j}" for j in range(int(info["n_actions"]) - 6)
+        ]
+        self._setup(
+            num_envs, int(info["n_agents"]), int(info["n_actions"]), int(info["obs_shape"]), int(info["state_shape"])
+        )
+        self._episode_limit_override = episode_limit
+
+    @staticmethod
+    def _map_registry() -> dict | None:
+        try:
+            return importlib.import_module("smac.env.starcraft2.maps.smac_maps").get_smac_map_registry()
+        except (ImportError, AttributeError):  # layout of another SMAC release: StarCraft2Env will check the name
+            return None
+
+    def _observe(self, i: int) -> None:
+        env = self._envs[i]
+        self._obs[i] = np.asarray(env.get_obs(), dtype=np.float32)
+        self._state[i] = np.asarray(env.get_state(), dtype=np.float32)
+        self._mask[i] = np.asarray(env.get_avail_actions(), dtype=np.int64) != 0
+        self._alive[i] = ~self._mask[i, :, 0]  # SMAC offers the no-op to dead agents only
+
+    def _reset(self, env_mask: np.ndarray, seed: int | None):
+        if env_mask.shape != (self.num_envs,):
+            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
+        if seed is not None:
+            # a game takes its seed at launch: masked copies restart now, the others at their next reset
+            self._pending_seeds = list(_copy_seeds(seed, self.num_envs))
+        for i in np.flatnonzero(env_mask):
+            if self._pending_seeds[i] is not None:
+                self._envs[i].close()
+                self._envs[i] = self._make(seed=self._pending_seeds[i])
+                if self._episode_limit_override is not None:
+                    self._envs[i].episode_limit = self._episode_limit_override
+                self._pending_seeds[i] = None
+            self._envs[i].reset()
+            self._observe(i)
+        self._running |= env_mask
+        return self._agent_obs(), self._infos(np.zeros(self.num_envs, dtype=bool))
+
+    def _step(self, actions: AgentArrays) -> StepResult:
+        joint = self._joint_actions(actions)
+        reward = np.zeros(self.num_envs, dtype=np.float32)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        won = np.zeros(self.num_envs, dtype=bool)
+        for i, env in enumerate(self._envs):
+            r, ended, info = env.step([int(a) for a in joint[i]])
+            # SMAC returns (0, True, {}) after restarting a crashed game: the episode was cut, not decided
+            cut = bool(info.get("episode_limit", False)) or (bool(ended) and "battle_won" not in info)
+            reward[i] = r
+            truncated[i] = bool(ended) and cut
+            terminated[i] = bool(ended) and not cut
+            won[i] = bool(info.get("battle_won", False))
+            self._observe(i)
+        return self._step_result(reward, terminated, truncated, won)
+
+    def close(self) -> None:
+        for env in self._envs:
+            env.close()
+
+
+# --- factories --------------------------------------------------------------------------------------------------------
+
+
+class SMACParallelEnv(ParallelView):
+    """The PettingZoo ParallelEnv of one copy (the same code as the batched env), with `backend` and `state_space`."""
+
+    @property
+    def backend(self) -> str:
+        return self.batched.backend
+
+    @property
+    def state_space(self) -> gymnasium.Space:
+        return self.batched.state_space
+
+
+def choose_backend(backend: str, map_name: str) -> str:
+    """Resolve ``"auto"`` (sc2 when a real install is found, else smax) and print which backend was taken."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if backend != "auto":
+        return backend
+    problems = sc2_problems(map_name)
+    if not problems:
+        print(
+            f"[cleandpo.envs.smac] backend='sc2' for {map_name!r}: StarCraft II found at {sc2_path()}", file=sys.stderr
+        )
+        return "sc2"
+    print(
+        f"[cleandpo.envs.smac] backend='smax' for {map_name!r} (JaxMARL SMAX on JAX; results are not comparable to "
+        f"StarCraft II's): the sc2 backend is unavailable because {problems[0]}",
+        file=sys.stderr,
+    )
+    return "smax"
+
+
+def batched_env(
+    map_name: str = "3s5z",
+    num_envs: int = 1,
+    backend: str = "auto",
+    seed: int | None = None,
+    episode_limit: int | None = None,
+    check_action_mask: bool = True,
+    **backend_kwargs: Any,
+) -> SMAXEnv | SC2Env:
+    """`num_envs` copies of a SMAC-style map on the chosen backend (see the module docstring for the contract).
+
+    `episode_limit` defaults to the backend's (SMAX 100 steps; SMAC per map). `backend_kwargs` go to the backend:
+    HeuristicEnemySMAX / SMAX options (e.g. ``enemy_shoots``, ``attack_mode``, ``won_battle_bonus``) or
+    StarCraft2Env options (e.g. ``difficulty``, ``reward_sparse``).
+    """
+    if not isinstance(map_name, str):
+        raise ValueError(f"map_name must be a string, got {map_name!r}")
+    chosen = choose_backend(backend, map_name)
+    cls = SMAXEnv if chosen == "smax" else SC2Env
+    return cls(
+        map_name,
+        num_envs=num_envs,
+        seed=seed,
+        episode_limit=episode_limit,
+        check_action_mask=check_action_mask,
+        **backend_kwargs,
+    )
+
+
+def parallel_env(map_name: str = "3s5z", backend: str = "auto", **kwargs: Any) -> SMACParallelEnv:
+    """The PettingZoo ParallelEnv of one copy; takes the keyword arguments of `batched_env` but `num_envs`."""
+    if "num_envs" in kwargs:
+        raise ValueError("parallel_env is one copy; use batched_env(num_envs=...) for several")
+    return SMACParallelEnv(batched_env(map_name, num_envs=1, backend=backend, **kwargs))
