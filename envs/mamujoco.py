@@ -283,7 +283,8 @@ class MaMuJoCoEnv(ParallelEnv):
             if len(actions) != len(parts) or [(p.shape, p.dtype.kind) for p in parts] != self._action_signature:
                 raise _Unusual
             flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
-            if not math.isfinite(flat.sum()):  # NaN and inf propagate through one cheap reduction
+            # NaN and inf propagate through one dot product (beyond 1e154 it overflows: the checking path decides)
+            if not math.isfinite(flat.dot(flat)):
                 raise _Unusual
         except (KeyError, TypeError, AttributeError, _Unusual):
             flat = self._checked_action(actions)

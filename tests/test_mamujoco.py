@@ -226,6 +226,20 @@ def test_obsk_is_the_same_when_v5_leaves_categories_out(scenario, agent_conf, kw
             np.testing.assert_array_equal(mine_obs[agent], theirs_obs[agent])
 
 
+def test_ant_contact_forces_follow_contact_force_range():
+    tight = {"contact_force_range": (-0.05, 0.05)}
+    from_state = mamujoco.parallel_env("Ant", "2x4", 0, **tight)
+    from_data = mamujoco.parallel_env("Ant", "2x4", 0, include_cfrc_ext_in_observation=False, **tight)
+    reached = False
+    for _, (obs_state, *_), (obs_data, *_) in run_side_by_side(from_state, from_data, 100):
+        for agent in from_state.possible_agents:
+            np.testing.assert_array_equal(obs_state[agent], obs_data[agent])
+            forces = obs_state[agent][["cfrc_ext" in label for label in from_state.observation_labels(agent)]]
+            assert np.abs(forces).max() <= 0.05
+            reached |= bool((np.abs(forces) == 0.05).any())
+    assert reached, "no contact force reached the bound, so clipping was not exercised"
+
+
 def test_custom_categories_match_mamujoco_v1():
     local = [["qpos", "qvel", "qfrc_actuator"], ["qvel"], ["qpos", "qvel"]]
     ours = mamujoco.parallel_env("HalfCheetah", "2x3", 2, local_categories=local, global_categories=["qvel"])
@@ -378,8 +392,11 @@ def test_bad_actions_raise_clear_errors():
             env.step(actions)
     assert env.agents == env.possible_agents, "a rejected action must not advance the episode"
     env.step({**good, "agent_0": [0.5, -0.5]})  # array-likes of floats are fine
-    huge = {**good, "agent_0": np.array([1e200, -1e200])}  # finite: clipped, not rejected
-    np.testing.assert_array_equal(env.global_action(huge)[:2], [1.0, -1.0])
+    for value in (1e100, 1e200):  # finite: clipped, not rejected (1e200 overflows the fast check's dot product)
+        huge = {**good, "agent_0": np.array([value, -value])}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            np.testing.assert_array_equal(env.global_action(huge)[:2], [1.0, -1.0])
     with pytest.raises(RuntimeError, match="before reset"):
         mamujoco.parallel_env("Hopper", "3x1").state()
 
