@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{shlex.join(run.command)}"
             )
         return 0
-    todo = [run for run in runs if not (run.folder / "scalars.csv").exists()]
+    # seed-major order: an interrupted benchmark has every algorithm on its first seeds rather than some on all
+    todo = sorted((run for run in runs if not (run.folder / "scalars.csv").exists()), key=lambda run: run.seed)
     print(f"{len(runs)} runs, {len(runs) - len(todo)} already done, {len(todo)} to go with {args.workers} workers")
     failed = 0
     with ThreadPoolExecutor(max_workers=args.workers) as pool:

@@ -231,21 +231,29 @@ class LoopedParallelEnv(BatchedEnv):
         }
 
     def _stack_agent_infos(self, infos_per_env: list[dict], valid: np.ndarray) -> dict[str, Any]:
-        """Per-env numeric infos of the first agent become per-env arrays; `action_mask` stays per agent."""
+        """Stack the copies' per-agent infos into the runner's layout (see `BatchedEnv`).
+
+        `action_mask` stays per agent (an agent without one gets an all-legal mask); any other numeric info becomes a
+        per-env array taken from the first agent that reports it. Copies outside `valid` (not reset) get zeros.
+        """
         stacked: dict[str, Any] = {}
-        first_valid = int(np.flatnonzero(valid)[0]) if valid.any() else None
-        if first_valid is None or not infos_per_env[first_valid]:
-            return stacked
-        sample = next(iter(infos_per_env[first_valid].values()), {})
-        for key, value in sample.items():
+        samples: dict[str, Any] = {}
+        for i in np.flatnonzero(valid):
+            for agent in self.possible_agents:
+                for key, value in infos_per_env[i].get(agent, {}).items():
+                    if np.isscalar(value) or isinstance(value, np.ndarray):
+                        samples.setdefault(key, (agent, np.asarray(value)))
+        for key, (first_agent, sample) in samples.items():
             if key == "action_mask":
-                stacked[key] = {
-                    a: np.stack([np.asarray(info.get(a, {}).get(key, value)) for info in infos_per_env])
-                    for a in self.possible_agents
-                }
-            elif np.isscalar(value) or isinstance(value, np.ndarray):
-                first_agent = self.possible_agents[0]
-                fill = np.zeros_like(np.asarray(value))
+                stacked[key] = {}
+                for agent in self.possible_agents:
+                    space = self.action_space(agent)
+                    all_legal = np.ones(space.n if hasattr(space, "n") else sample.shape, dtype=sample.dtype)
+                    stacked[key][agent] = np.stack(
+                        [np.asarray(info.get(agent, {}).get(key, all_legal)) for info in infos_per_env]
+                    )
+            else:
+                fill = np.zeros_like(sample)
                 stacked[key] = np.stack(
                     [np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env]
                 )
