@@ -1,0 +1,171 @@
+"""cleandpo.benchmark and cleandpo.plot: run expansion, a real tiny benchmark, figures, and aggregates by hand."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cleandpo import benchmark, plot
+
+ROOT = Path(__file__).resolve().parents[1]
+DPO = str(ROOT / "algos" / "dpo_stochastic_game.py")
+IPPO = str(ROOT / "algos" / "ippo_stochastic_game.py")
+
+
+def test_expand_makes_one_run_per_algo_task_seed(tmp_path):
+    runs = benchmark.expand(
+        [f"DPO={DPO}", f"IPPO-KL={DPO} --no-sqrt-penalty"],
+        ["small=--num-states 4", "big="],
+        [1, 2],
+        tmp_path,
+        extra="--total-timesteps 100",
+    )
+    assert len(runs) == 8
+    run = next(r for r in runs if r.algo == "IPPO-KL" and r.task == "small" and r.seed == 2)
+    assert run.folder == tmp_path.resolve() / "small" / "IPPO-KL" / "seed_2"
+    assert run.command[1:] == [
+        DPO,
+        "--no-sqrt-penalty",
+        "--num-states",
+        "4",
+        "--total-timesteps",
+        "100",
+        "--seed",
+        "2",
+        "--exp-name",
+        "IPPO-KL",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("algos", "message"),
+    [
+        (["DPO"], "must look like 'LABEL=...'"),
+        ([f"DPO={DPO}", f"DPO={IPPO}"], "labels must be unique"),
+        (["DPO=algos/nope.py"], "does not exist"),
+        ([f"a/b={DPO}"], "must not contain '/'"),
+        (["DPO=--seed 1"], "must start with a script path"),
+    ],
+)
+def test_expand_rejects_bad_entries(algos, message, tmp_path):
+    with pytest.raises(ValueError, match=message):
+        benchmark.expand(algos, ["default="], [1], tmp_path)
+
+
+def run_tool(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "WANDB_MODE": "disabled"},
+    )
+
+
+def test_dry_run_prints_the_commands(tmp_path):
+    result = run_tool(
+        "cleandpo.benchmark", "--algos", f"DPO={DPO}", "--seeds", "1", "2", "--out", "res", "--dry-run", cwd=tmp_path
+    )
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 2 and all("--exp-name DPO" in line and DPO in line for line in lines)
+    assert not (tmp_path / "res").exists()
+
+
+@pytest.mark.slow
+def test_real_benchmark_then_plot(tmp_path):
+    tiny = "--num-states 4 --num-agents 2 --num-actions 3 --num-envs 4 --num-steps 4 --total-timesteps 64"
+    args = [
+        "--algos",
+        f"DPO={DPO}",
+        f"IPPO={IPPO}",
+        "--seeds",
+        "1",
+        "2",
+        "--workers",
+        "2",
+        "--out",
+        "res",
+        "--extra",
+        tiny,
+    ]
+    result = run_tool("cleandpo.benchmark", *args, cwd=tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "[4/4]" in result.stdout
+    files = sorted((tmp_path / "res").glob("default/*/seed_*/scalars.csv"))
+    assert len(files) == 4
+    again = run_tool("cleandpo.benchmark", *args, cwd=tmp_path)
+    assert "4 already done, 0 to go" in again.stdout
+
+    result = run_tool(
+        "cleandpo.plot",
+        "res",
+        "--metric",
+        "charts/normalized_score",
+        "--hline",
+        "1",
+        "--out",
+        "fig/score",
+        "--marl-eval",
+        "fig/marl_eval.json",
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr
+    png = tmp_path / "fig" / "score.png"
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "fig" / "score.pdf").exists()
+    assert "| default | DPO | 2 |" in result.stdout
+    exported = json.loads((tmp_path / "fig" / "marl_eval.json").read_text())
+    assert set(exported["res"]["default"]) == {"DPO", "IPPO"}
+    assert set(exported["res"]["default"]["DPO"]) == {"seed_1", "seed_2"}
+
+
+def write_run(root: Path, task: str, algo: str, seed: int, values: list[float]) -> None:
+    folder = root / task / algo / f"seed_{seed}"
+    folder.mkdir(parents=True)
+    with open(folder / "scalars.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["tag", "step", "value"])
+        writer.writerows(("charts/episodic_return", 100 * (i + 1), v) for i, v in enumerate(values))
+        writer.writerow(("charts/SPS", 100, 1234.0))
+
+
+def test_aggregates_match_a_hand_computation(tmp_path):
+    # final score = mean of the last 10% of points (here the last point of 10) per seed
+    finals = [3.0, 1.0, 10.0, 2.0]
+    for seed, final in enumerate(finals, 1):
+        write_run(tmp_path, "spread", "DPO", seed, [0.0] * 9 + [final])
+    write_run(tmp_path, "spread", "IPPO", 1, [0.0] * 9 + [4.0])
+    curves = plot.load_curves(tmp_path, "charts/episodic_return")
+    scores = plot.final_scores(curves, final_fraction=0.1)
+    np.testing.assert_allclose(sorted(scores["spread"]["DPO"]), [1.0, 2.0, 3.0, 10.0])
+    rows = plot.aggregate_table(scores, references={"spread": (0.0, 2.0)})
+    dpo_row = next(row for row in rows if row["algo"] == "DPO")
+    assert dpo_row["mean"] == pytest.approx((3 + 1 + 10 + 2) / 4 / 2)
+    assert dpo_row["iqm"] == pytest.approx((2 + 3) / 2 / 2)  # middle two of [1, 2, 3, 10], normalised by 2
+    low, high = dpo_row["mean_ci"]
+    assert 0.5 <= low < dpo_row["mean"] < high <= 5.0  # inside the range of normalised values
+    assert plot.iqm(np.array([5.0, 1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 3.5])) == pytest.approx(np.mean([2, 3, 3.5, 4]))
+
+
+def test_curves_on_a_common_grid_interpolate_each_seed(tmp_path):
+    runs = {1: (np.array([0, 10]), np.array([0.0, 1.0])), 2: (np.array([0, 5, 20]), np.array([2.0, 2.0, 4.0]))}
+    grid, values = plot.on_grid(runs, points=3)
+    np.testing.assert_allclose(grid, [0, 5, 10])
+    np.testing.assert_allclose(values, [[0.0, 0.5, 1.0], [2.0, 2.0, 2 + 2 * 5 / 15]])
+
+
+def test_plot_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no <task>/<algo>/seed_<n>/scalars.csv"):
+        plot.load_curves(tmp_path, "charts/episodic_return")
+    write_run(tmp_path, "t", "a", 1, [1.0])
+    with pytest.raises(ValueError, match="has no scalar 'charts/nope'"):
+        plot.load_curves(tmp_path, "charts/nope")
+    with pytest.raises(ValueError, match="TASK=LOW,HIGH"):
+        plot.parse_references(["spread=1"])
