@@ -143,6 +143,7 @@ class SMACEnvBase(BatchedEnv):
     dead_action: int
     action_meanings: list[str]
     episode_limit: int
+    check_action_mask: bool  # an attribute, so a test harness may switch it off for an existing env
 
     def _setup(self, num_envs: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> None:
         self.num_envs = num_envs
