@@ -71,6 +71,28 @@ def _map(path: str, size: int) -> mmap.mmap:
         os.close(fd)
 
 
+_PLAIN = {np.float64: float, np.int64: int, np.bool_: bool}
+
+
+def _plain_info(info: dict) -> dict:
+    """The env's per-agent infos with numpy float64 / int64 / bool scalars as the equal Python scalars.
+
+    They stack to the same arrays (float64, int64, bool), and pickle several times faster, which matters when
+    every step sends one info dict per copy. Dicts shared between agents stay shared (pickled once).
+    """
+    done: dict[int, Any] = {}
+    plain = {}
+    for agent, agent_info in info.items():
+        if id(agent_info) not in done:
+            done[id(agent_info)] = (
+                {k: _PLAIN[type(v)](v) if type(v) in _PLAIN else v for k, v in agent_info.items()}
+                if isinstance(agent_info, dict)
+                else agent_info
+            )
+        plain[agent] = done[id(agent_info)]
+    return plain
+
+
 def _worker_main(conn: Connection, payload: bytes) -> None:
     """Worker loop: build the copies, then answer reset/step/render/close requests until told to close.
 
@@ -129,12 +151,13 @@ def _worker_main(conn: Connection, payload: bytes) -> None:
                         out["rewards"][a][row] = reward[a]
                         out["terminations"][a][row] = term[a]
                         out["truncations"][a][row] = trunc[a]
-                    infos.append(info)
+                    infos.append(_plain_info(info))
                 conn.send(("ok", infos))
             elif command == "reset":
                 infos = [{} for _ in envs]
                 for i, seed in argument:
-                    obs, infos[i] = envs[i].reset(seed=seed)
+                    obs, info = envs[i].reset(seed=seed)
+                    infos[i] = _plain_info(info)
                     write_obs(first_row + i, obs)
                 conn.send(("ok", infos))
             elif command == "render":

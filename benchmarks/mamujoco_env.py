@@ -1,0 +1,166 @@
+"""Joint steps per second of our multi-agent MuJoCo against raw Gymnasium and mamujoco_v1 (docs/envs/mamujoco.md).
+
+Single copy: raw ``gymnasium.make("HalfCheetah-v5")``, ours (HalfCheetah 3x2 and 2x3, obsk 2) and Gymnasium-Robotics'
+``mamujoco_v1`` (2x3, obsk 2: it has no 3x2), each stepped in a Python loop with uniformly random actions drawn
+beforehand (so the figures measure the environments, not the sampling) and reset when an episode ends. Many copies:
+8 copies of ours (3x2, obsk 2) through `cleandpo.vector.VectorEnv` over `LoopedParallelEnv` and over
+`SubprocessBatchedEnv` with 2 workers. A joint step is one step of all agents of one copy. The measurements alternate
+over a few rounds and the median is reported, since the machine may be shared.
+
+    python benchmarks/mamujoco_env.py [--seconds 2] [--rounds 5] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+import warnings
+from collections.abc import Callable
+
+import gymnasium
+import numpy as np
+
+from cleandpo.envs import mamujoco
+from cleandpo.vector import LoopedParallelEnv, VectorEnv
+from cleandpo.workers import SubprocessBatchedEnv
+
+POOL = 1000  # pre-drawn random actions, cycled
+CHUNK = 100  # steps between clock reads
+
+
+def timed(step: Callable[[int], None], seconds: float) -> tuple[float, float]:
+    """Steps per second of `step(i)` run for about `seconds`: per wall-clock second and per CPU second of this process.
+
+    On a shared machine the CPU-time rate is the steadier comparison of single-process code; the wall-clock rate is
+    what a training run sees (and the only meaningful one for worker processes).
+    """
+    steps = 0
+    start, cpu_start = time.perf_counter(), time.process_time()
+    while (elapsed := time.perf_counter() - start) < seconds:
+        for i in range(steps, steps + CHUNK):
+            step(i % POOL)
+        steps += CHUNK
+    return steps / elapsed, steps / (time.process_time() - cpu_start)
+
+
+def raw_gymnasium(seconds: float, scenario: str = "HalfCheetah") -> tuple[float, float]:
+    env = gymnasium.make(f"{scenario}-v5")
+    env.reset(seed=0)
+    space = env.action_space
+    actions = np.random.default_rng(0).uniform(-1, 1, (POOL, *space.shape)).clip(space.low, space.high)
+    actions = actions.astype(np.float32)
+
+    def step(i: int) -> None:
+        _, _, terminated, truncated, _ = env.step(actions[i])
+        if terminated or truncated:
+            env.reset()
+
+    return timed(step, seconds)
+
+
+def parallel_env_loop(env, seconds: float) -> tuple[float, float]:
+    """A PettingZoo ParallelEnv (ours or mamujoco_v1) stepped with pre-drawn per-agent actions."""
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    shapes = {a: env.action_space(a).shape for a in env.possible_agents}
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    actions = [
+        {a: rng.uniform(-1, 1, s).clip(spaces[a].low, spaces[a].high).astype(np.float32) for a, s in shapes.items()}
+        for _ in range(POOL)
+    ]
+
+    def step(i: int) -> None:
+        env.step(actions[i])
+        if not env.agents:
+            env.reset()
+
+    return timed(step, seconds)
+
+
+def vector_loop(batched, seconds: float) -> tuple[float, float]:
+    """Joint steps per second (all copies) of a BatchedEnv driven by VectorEnv."""
+    env = VectorEnv(batched)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n = env.num_envs
+    shapes = {a: env.single_action_spaces[a].shape for a in env.agents}
+    actions = [{a: rng.uniform(-1, 1, (n, *s)).astype(np.float32) for a, s in shapes.items()} for _ in range(POOL)]
+    wall, cpu = timed(lambda i: env.step(actions[i]), seconds)
+    return wall * n, cpu * n
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds; the median is reported")
+    parser.add_argument("--copies", type=int, default=8, help="copies for the Looped / Subprocess comparison")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of SubprocessBatchedEnv")
+    parser.add_argument(
+        "--extra-tasks",
+        nargs="*",
+        default=[],
+        help="more SCENARIO:AGENT_CONF tasks to compare with their raw v5 env (obsk 2), e.g. Ant:4x2 Humanoid:17x1",
+    )
+    args = parser.parse_args()
+    if args.seconds <= 0 or args.rounds < 1 or args.copies < 1 or not 1 <= args.workers <= args.copies:
+        parser.error(
+            f"need --seconds > 0, --rounds >= 1, --copies >= 1, 1 <= --workers <= --copies; got {args.seconds}, "
+            f"{args.rounds}, {args.copies}, {args.workers}"
+        )
+    warnings.filterwarnings("ignore", category=DeprecationWarning)  # pettingzoo's notice on importing the reference
+    from gymnasium_robotics import mamujoco_v1
+
+    ours_3x2 = mamujoco.parallel_env("HalfCheetah", "3x2", 2)
+    ours_2x3 = mamujoco.parallel_env("HalfCheetah", "2x3", 2)
+    ref_2x3 = mamujoco_v1.parallel_env("HalfCheetah", "2x3", agent_obsk=2)
+    make = functools.partial(mamujoco.parallel_env, "HalfCheetah", "3x2", 2)
+    looped = LoopedParallelEnv([make] * args.copies)
+    subprocess = SubprocessBatchedEnv([make] * args.copies, num_workers=args.workers)
+    single = {
+        "gymnasium HalfCheetah-v5 (raw)": lambda: raw_gymnasium(args.seconds),
+        "cleandpo 3x2 obsk 2": lambda: parallel_env_loop(ours_3x2, args.seconds),
+        "cleandpo 2x3 obsk 2": lambda: parallel_env_loop(ours_2x3, args.seconds),
+        "mamujoco_v1 2x3 obsk 2": lambda: parallel_env_loop(ref_2x3, args.seconds),
+    }
+    vector = {
+        f"LoopedParallelEnv, {args.copies} copies": lambda: vector_loop(looped, args.seconds),
+        f"SubprocessBatchedEnv, {args.copies} copies, {args.workers} workers": lambda: vector_loop(
+            subprocess, args.seconds
+        ),
+    }
+    for task in args.extra_tasks:
+        scenario, _, agent_conf = task.partition(":")
+        env = mamujoco.parallel_env(scenario, agent_conf, 2)  # raises a ValueError naming the choices if unknown
+        single[f"gymnasium {scenario}-v5 (raw)"] = functools.partial(raw_gymnasium, args.seconds, scenario)
+        single[f"cleandpo {scenario} {agent_conf} obsk 2"] = functools.partial(parallel_env_loop, env, args.seconds)
+    results: dict[str, list[tuple[float, float]]] = {name: [] for name in (*single, *vector)}
+    try:
+        for _ in range(args.rounds):
+            for name, measure in (*single.items(), *vector.items()):
+                results[name].append(measure())
+    finally:
+        subprocess.close()
+    wall = {name: float(np.median([w for w, _ in values])) for name, values in results.items()}
+    cpu = {name: float(np.median([c for _, c in values])) for name, values in results.items()}
+
+    print(f"Random actions; joint steps/s, median of {args.rounds} rounds of {args.seconds} s")
+    print(f"{'env':<34}{'wall steps/s':>14}{'vs raw':>8}{'vs v1':>7}{'CPU steps/s':>14}{'vs raw':>8}{'vs v1':>7}")
+    raw, ref = "gymnasium HalfCheetah-v5 (raw)", "mamujoco_v1 2x3 obsk 2"
+    for name in single:
+        if "(raw)" in name:  # the rows below compare with this raw env; mamujoco_v1 only runs HalfCheetah
+            raw, ref = name, (ref if name.startswith("gymnasium HalfCheetah") else None)
+        wall_v1 = f"{wall[name] / wall[ref]:>7.2f}" if ref else f"{'-':>7}"
+        cpu_v1 = f"{cpu[name] / cpu[ref]:>7.2f}" if ref else f"{'-':>7}"
+        print(
+            f"{name:<34}{wall[name]:>14,.0f}{wall[name] / wall[raw]:>8.3f}{wall_v1}"
+            f"{cpu[name]:>14,.0f}{cpu[name] / cpu[raw]:>8.3f}{cpu_v1}"
+        )
+    first = next(iter(vector))
+    print(f"\n{'HalfCheetah 3x2 obsk 2 through VectorEnv':<56}{'wall steps/s':>14}{'vs looped':>11}")
+    for name in vector:
+        print(f"{name:<56}{wall[name]:>14,.0f}{wall[name] / wall[first]:>11.2f}")
+
+
+if __name__ == "__main__":
+    main()
