@@ -112,6 +112,17 @@ class BatchedEnv(abc.ABC):
         """Render copy 0 (only where the env supports a render mode)."""
         return None
 
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue every copy exactly where it is (for checkpoints that resume bit for bit).
+
+        Natively batched ports implement it; others raise, and a resumed run starts their episodes afresh.
+        """
+        raise NotImplementedError(f"{type(self).__name__} cannot save its simulation state")
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what `get_state` returned."""
+        raise NotImplementedError(f"{type(self).__name__} cannot restore a simulation state")
+
     def close(self) -> None:  # noqa: B027 - most envs hold nothing to release
         """Release resources."""
 
@@ -177,6 +188,39 @@ class ParallelView(ParallelEnv):
         self.batched.close()
 
 
+def stack_agent_infos(
+    infos_per_env: list[dict],
+    valid: np.ndarray,
+    agents: Sequence[str],
+    action_space: Callable[[str], gymnasium.Space],
+) -> dict[str, Any]:
+    """Stack the copies' PettingZoo per-agent infos into the runner's layout (see `BatchedEnv`).
+
+    `action_mask` stays per agent (an agent without one gets an all-legal mask); any other numeric info becomes a
+    per-env array taken from the first agent that reports it. Copies outside `valid` (not reset) get zeros.
+    """
+    stacked: dict[str, Any] = {}
+    samples: dict[str, Any] = {}
+    for i in np.flatnonzero(valid):
+        for agent in agents:
+            for key, value in infos_per_env[i].get(agent, {}).items():
+                if np.isscalar(value) or isinstance(value, np.ndarray):
+                    samples.setdefault(key, (agent, np.asarray(value)))
+    for key, (first_agent, sample) in samples.items():
+        if key == "action_mask":
+            stacked[key] = {}
+            for agent in agents:
+                space = action_space(agent)
+                all_legal = np.ones(space.n if hasattr(space, "n") else sample.shape, dtype=sample.dtype)
+                stacked[key][agent] = np.stack(
+                    [np.asarray(info.get(agent, {}).get(key, all_legal)) for info in infos_per_env]
+                )
+        else:
+            fill = np.zeros_like(sample)
+            stacked[key] = np.stack([np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env])
+    return stacked
+
+
 class LoopedParallelEnv(BatchedEnv):
     """`num_envs` independent PettingZoo ParallelEnvs stepped one after another in this process.
 
@@ -209,7 +253,7 @@ class LoopedParallelEnv(BatchedEnv):
         for i in np.flatnonzero(env_mask):
             copy_seed = int(self._seed_rng.integers(2**31 - 1))
             self._last_obs[i], infos_per_env[i] = self.envs[i].reset(seed=copy_seed)
-        return self._stack_obs(), self._stack_agent_infos(infos_per_env, env_mask)
+        return self._stack_obs(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
 
     def _step(self, actions):
         rewards = {a: np.zeros(self.num_envs, dtype=np.float32) for a in self.possible_agents}
@@ -223,41 +267,18 @@ class LoopedParallelEnv(BatchedEnv):
                 rewards[a][i], terms[a][i], truncs[a][i] = reward[a], term[a], trunc[a]
             infos_per_env.append(info)
         everywhere = np.ones(self.num_envs, dtype=bool)
-        return self._stack_obs(), rewards, terms, truncs, self._stack_agent_infos(infos_per_env, everywhere)
+        return (
+            self._stack_obs(),
+            rewards,
+            terms,
+            truncs,
+            stack_agent_infos(infos_per_env, everywhere, self.possible_agents, self.action_space),
+        )
 
     def _stack_obs(self) -> AgentArrays:
         return {
             a: np.stack([np.asarray(obs[a], dtype=np.float32) for obs in self._last_obs]) for a in self.possible_agents
         }
-
-    def _stack_agent_infos(self, infos_per_env: list[dict], valid: np.ndarray) -> dict[str, Any]:
-        """Stack the copies' per-agent infos into the runner's layout (see `BatchedEnv`).
-
-        `action_mask` stays per agent (an agent without one gets an all-legal mask); any other numeric info becomes a
-        per-env array taken from the first agent that reports it. Copies outside `valid` (not reset) get zeros.
-        """
-        stacked: dict[str, Any] = {}
-        samples: dict[str, Any] = {}
-        for i in np.flatnonzero(valid):
-            for agent in self.possible_agents:
-                for key, value in infos_per_env[i].get(agent, {}).items():
-                    if np.isscalar(value) or isinstance(value, np.ndarray):
-                        samples.setdefault(key, (agent, np.asarray(value)))
-        for key, (first_agent, sample) in samples.items():
-            if key == "action_mask":
-                stacked[key] = {}
-                for agent in self.possible_agents:
-                    space = self.action_space(agent)
-                    all_legal = np.ones(space.n if hasattr(space, "n") else sample.shape, dtype=sample.dtype)
-                    stacked[key][agent] = np.stack(
-                        [np.asarray(info.get(agent, {}).get(key, all_legal)) for info in infos_per_env]
-                    )
-            else:
-                fill = np.zeros_like(sample)
-                stacked[key] = np.stack(
-                    [np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env]
-                )
-        return stacked
 
     def render(self):
         return self.envs[0].render()
@@ -294,10 +315,17 @@ class VectorEnv:
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
 
     @classmethod
-    def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int) -> VectorEnv:
-        """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory)."""
+    def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int, num_workers: int = 0) -> VectorEnv:
+        """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory), stepped in this process or,
+        with `num_workers` >= 1, in that many subprocesses (`cleandpo.workers.SubprocessBatchedEnv`)."""
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0 (0: step in this process), got {num_workers}")
+        if num_workers:
+            from cleandpo.workers import SubprocessBatchedEnv
+
+            return cls(SubprocessBatchedEnv([env_fn] * num_envs, num_workers=num_workers))
         return cls(LoopedParallelEnv([env_fn] * num_envs))
 
     def reset(self, seed: int | None = None) -> tuple[AgentArrays, dict[str, Any]]:
@@ -326,6 +354,19 @@ class VectorEnv:
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
         return obs, rewards, terms, truncs, infos
+
+    def get_state(self) -> dict[str, Any]:
+        """The runner's and the env's state, for checkpoints; raises NotImplementedError where the env cannot."""
+        return {
+            "env": self.env.get_state(),
+            "episode_return": self._episode_return.copy(),
+            "episode_length": self._episode_length.copy(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.env.set_state(state["env"])
+        self._episode_return[:] = state["episode_return"]
+        self._episode_length[:] = state["episode_length"]
 
     def close(self) -> None:
         self.env.close()

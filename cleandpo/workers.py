@@ -30,7 +30,7 @@ import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from cleandpo.vector import AgentArrays, BatchedEnv, LoopedParallelEnv, StepResult
+from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, stack_agent_infos
 
 _POLL_SECONDS = 1.0  # how often a waiting parent checks that a silent worker is still alive
 _SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else None  # tmpfs: the mapped file is plain shared memory
@@ -334,7 +334,7 @@ class SubprocessBatchedEnv(BatchedEnv):
 
     def _stack_infos(self, infos_per_env: list[dict], valid: np.ndarray) -> dict[str, Any]:
         # The same stacking as LoopedParallelEnv (it only reads possible_agents), so infos match key for key.
-        return LoopedParallelEnv._stack_agent_infos(self, infos_per_env, valid)  # type: ignore[arg-type]
+        return stack_agent_infos(infos_per_env, valid, self.possible_agents, self.action_space)
 
     def _copy_out(self, output: str) -> AgentArrays:
         # copies: the workers overwrite the shared arrays at the next call

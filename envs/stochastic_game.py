@@ -5,7 +5,7 @@ from P(. | s, a_1..a_N). Episodes start in state 0 and are truncated after `hori
 states). Because the tables are known, the global optimum, the return of any product policy and the random-policy
 return are computed exactly here, which is what makes the game a didactic benchmark.
 
-Joint actions are indexed in C order: joint = ((a_1 * A + a_2) * A + ...) * A + a_N, matching ``reward[s, a_1, ..., a_N]``.
+Joint actions are indexed in C order, joint = ((a_1 * A + a_2) * A + ...) * A + a_N, as ``reward[s, a_1, ..., a_N]``.
 The default game (100 states, 6 agents, 5 actions) has a 625 MB float32 transition table: `StochasticGame.generate`
 caches it, and every copy of the environment refers to the same `StochasticGame`.
 """
@@ -24,7 +24,7 @@ from cleandpo.vector import BatchedEnv, ParallelView
 
 @dataclass(frozen=True, eq=False)
 class StochasticGame:
-    """Reward ``(S, A, ..., A)`` and transition ``(S, A, ..., A, S)`` tables of a cooperative game, with exact solvers."""
+    """Reward ``(S, A, ..., A)`` and transition ``(S, A, ..., A, S)`` tables of a cooperative game; exact solvers."""
 
     reward: np.ndarray
     transition: np.ndarray
@@ -107,8 +107,11 @@ class StochasticGame:
 
         Cached per process, so asking twice for the same game returns the same tables.
         """
-        for name, value, minimum in (("num_states", num_states, 1), ("num_agents", num_agents, 1),
-                                     ("num_actions", num_actions, 2)):
+        for name, value, minimum in (
+            ("num_states", num_states, 1),
+            ("num_agents", num_agents, 1),
+            ("num_actions", num_actions, 2),
+        ):
             if value < minimum:
                 raise ValueError(f"{name} must be >= {minimum}, got {value}")
         return _generate_cached(seed, num_states, num_agents, num_actions, num_states if horizon is None else horizon)
@@ -231,8 +234,24 @@ class StochasticGameEnv(BatchedEnv):
         truncated = self.t >= self.game.horizon
         never = np.zeros(self.num_envs, dtype=bool)
         rewards = {a: team_reward for a in self.possible_agents}
-        return (self._observe(), rewards, {a: never for a in self.possible_agents},
-                {a: truncated for a in self.possible_agents}, {})
+        return (
+            self._observe(),
+            rewards,
+            {a: never for a in self.possible_agents},
+            {a: truncated for a in self.possible_agents},
+            {},
+        )
+
+    def get_state(self) -> dict:
+        """Current states, steps and random generator of every copy (not the shared tables)."""
+        return {"states": self.states.copy(), "t": self.t.copy(), "rng": self.rng.bit_generator.state}
+
+    def set_state(self, state: dict) -> None:
+        if state["states"].shape != (self.num_envs,):
+            raise ValueError(f"saved state holds {state['states'].shape[0]} copies, this env has {self.num_envs}")
+        self.states, self.t = state["states"].copy(), state["t"].copy()
+        self.rng = np.random.default_rng()
+        self.rng.bit_generator.state = state["rng"]
 
     def state(self) -> np.ndarray:
         """Global state of every copy: the one-hot state, which every agent already observes."""
@@ -260,8 +279,15 @@ def batched_env(
     horizon: int | None = None,
 ) -> StochasticGameEnv:
     """`num_envs` copies of a game: a given one, one loaded from `game_path`, or one generated from `seed`."""
-    game = _make_game(game, game_path, seed=seed, num_states=num_states, num_agents=num_agents,
-                      num_actions=num_actions, horizon=horizon)
+    game = _make_game(
+        game,
+        game_path,
+        seed=seed,
+        num_states=num_states,
+        num_agents=num_agents,
+        num_actions=num_actions,
+        horizon=horizon,
+    )
     return StochasticGameEnv(game, num_envs)
 
 

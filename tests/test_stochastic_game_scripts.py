@@ -75,8 +75,9 @@ def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False, 
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
-    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
+    """Every scalar of the one run under `run_dir`/runs, across its event files (a resumed run writes several)."""
+    (log_dir,) = (run_dir / "runs").iterdir()
+    accumulator = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})
     accumulator.Reload()
     return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
 
@@ -160,3 +161,67 @@ def test_dpo_learns_a_small_game_beyond_random_and_no_op(tmp_path):
     idle_score = (idle_return - random_return) / (optimum - random_return)
     assert abs(idle_score) < 0.05
     assert final_score > 0.5, f"DPO reached only {final_score:.3f} of the optimum"
+
+
+RESUME_RUN = [*TINY_GAME, "--num-envs", "4", "--num-steps", "5", "--save-model", "--save-interval", "3"]
+
+
+@pytest.mark.parametrize("script", ["dpo_stochastic_game", "ippo_stochastic_game"])
+def test_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    whole.mkdir(), split.mkdir()
+    result = run_script(script, [*RESUME_RUN, "--total-timesteps", "200"], whole)  # 10 iterations
+    assert result.returncode == 0, result.stderr[-3000:]
+    result = run_script(script, [*RESUME_RUN, "--total-timesteps", "120"], split)  # 6 iterations, then resume
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = split.glob("runs/*/*.cleandpo_model")
+    result = run_script(script, ["--resume", str(checkpoint), "--total-timesteps", "200"], split)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resumed" in result.stdout and "at iteration 6, global_step 120" in result.stdout
+    expected = {tag: values for tag, values in scalars(whole).items() if tag != "charts/SPS"}
+    got = {tag: values for tag, values in scalars(split).items() if tag != "charts/SPS"}
+    assert got == expected
+    assert torch.load(checkpoint, weights_only=False)["global_step"] == 200
+
+
+def test_killed_run_resumes_without_loss_beyond_the_last_save(tmp_path):
+    script = ALGOS / "dpo_stochastic_game.py"
+    args = [*RESUME_RUN, "--total-timesteps", "40000", "--log-interval", "1"]
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    process = subprocess.Popen(
+        [sys.executable, str(script), *args],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    saved_at = None
+    for line in process.stdout:  # kill a few iterations after the second checkpoint
+        if line.startswith("iteration 8/"):
+            process.kill()
+            break
+    process.wait(timeout=60)
+    assert process.returncode != 0, "the run finished before it could be killed"
+    (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    assert not list(tmp_path.glob("runs/*/*.tmp"))
+    saved_at = torch.load(checkpoint, weights_only=False)["iteration"]
+    assert saved_at == 6
+    result = run_script("dpo_stochastic_game", ["--resume", str(checkpoint), "--total-timesteps", "400"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    steps = [step for step, _ in scalars(tmp_path)["charts/true_return"]]
+    assert steps == list(range(20, 401, 20))  # every iteration logged once: the killed tail was purged and redone
+
+
+@pytest.mark.parametrize(
+    ("make_file", "message"),
+    [
+        (lambda path: path.write_bytes(b"not a checkpoint"), "is not a readable checkpoint"),
+        (lambda path: torch.save({"script": "ippo_mpe.py", "args": {}}, path), "is a checkpoint of 'ippo_mpe.py'"),
+    ],
+)
+def test_resume_rejects_foreign_or_corrupt_checkpoints(make_file, message, tmp_path):
+    path = tmp_path / "bad.cleandpo_model"
+    make_file(path)
+    result = run_script("dpo_stochastic_game", ["--resume", str(path)], tmp_path)
+    assert result.returncode != 0 and message in result.stderr
