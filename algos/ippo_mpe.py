@@ -78,7 +78,7 @@ class Args:
     """the K epochs to update the policy"""
     norm_adv: bool = True
     """toggles advantage normalization (per agent)"""
-    ent_coef: float = 0.01
+    ent_coef: float = 0.0
     """coefficient of the entropy bonus"""
     max_grad_norm: float = 0.5
     """the maximum gradient norm, clipped per agent and separately for actor and critic"""
@@ -309,8 +309,8 @@ if __name__ == "__main__":
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             for optimizer in (actor_optimizer, critic_optimizer):
                 optimizer.param_groups[0]["lr"] = frac * args.learning_rate
-        if args.capture_video and (iteration - 1) % args.video_interval == 0:
-            video_frames = []
+        if args.capture_video and (iteration - 1) % args.video_interval == 0 and not video_frames:
+            video_frames = []  # armed: recording starts at copy 0's next episode (one in progress is kept)
 
         rollout_start = time.time()
         episode_returns, episode_lengths, episode_successes, episode_distances = [], [], [], []
