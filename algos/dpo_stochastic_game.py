@@ -250,6 +250,23 @@ def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: in
         )
 
 
+def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
+    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`."""
+    args = Args(**checkpoint["args"])
+    game = envs.env.game
+    agents = Agents(len(envs.agents), game.num_states, game.num_actions, args.hidden_size).to(device)
+    agents.load_state_dict(checkpoint["agents"])
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
+        with torch.no_grad():
+            logprobs = agents.get_logprobs(x)
+        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
+        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
+
+    return act
+
+
 def save_checkpoint(path: str, checkpoint: dict) -> None:
     """Write then rename, so a kill never leaves a torn checkpoint."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
@@ -536,6 +553,7 @@ if __name__ == "__main__":
                 model_path,
                 {
                     "script": os.path.basename(__file__),
+                    "script_path": os.path.abspath(__file__),
                     "args": vars(args),
                     "run_name": run_name,
                     "wandb_id": wandb.run.id if args.track else None,

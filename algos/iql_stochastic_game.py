@@ -182,6 +182,25 @@ def greedy_policy_table(q_network: QNetworks, num_states: int, num_agents: int, 
     return torch.nn.functional.one_hot(q_values.argmax(-1), q_values.shape[-1]).double().cpu().numpy()
 
 
+def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
+    """The saved Q-networks' greedy policy as `act(obs, infos, greedy) -> actions`, for `cleandpo.evaluate`."""
+    args = Args(**checkpoint["args"])
+    game = envs.env.game
+    q_network = QNetworks(len(envs.agents), game.num_states, game.num_actions, args.hidden_size).to(device)
+    q_network.load_state_dict(checkpoint["q_network"])
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
+        with torch.no_grad():
+            action = q_network(x).argmax(-1).cpu().numpy()
+        if not greedy:  # the exploration policy at the end of training
+            explore = np.random.random(action.shape) < args.end_e
+            action = np.where(explore, np.random.randint(game.num_actions, size=action.shape), action)
+        return {a: action[:, i] for i, a in enumerate(envs.agents)}
+
+    return act
+
+
 def check_finite(name: str, value: torch.Tensor, global_step: int) -> None:
     """Stop at the first NaN or inf instead of training on garbage."""
     if not torch.isfinite(value).all():
@@ -339,6 +358,8 @@ if __name__ == "__main__":
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
         checkpoint = {
+            "script": os.path.basename(__file__),
+            "script_path": os.path.abspath(__file__),
             "q_network": q_network.state_dict(),
             "target_network": target_network.state_dict(),
             "optimizer": optimizer.state_dict(),

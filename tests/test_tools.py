@@ -169,3 +169,41 @@ def test_plot_errors_are_clear(tmp_path):
         plot.load_curves(tmp_path, "charts/nope")
     with pytest.raises(ValueError, match="TASK=LOW,HIGH"):
         plot.parse_references(["spread=1"])
+
+
+@pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
+def test_evaluate_a_real_checkpoint(script, tmp_path):
+    from cleandpo import evaluate
+
+    tiny = ["--num-states", "5", "--num-agents", "2", "--num-actions", "3", "--num-envs", "4", "--save-model"]
+    budget = {
+        "dpo_stochastic_game": ["--num-steps", "5", "--total-timesteps", "200"],
+        "iql_stochastic_game": ["--total-timesteps", "400", "--learning-starts", "100", "--eval-frequency", "100"],
+    }
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / f"{script}.py"), *tiny, *budget[script]],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    for greedy in (True, False):
+        figures = evaluate.evaluate(str(checkpoint), episodes=400, greedy=greedy)
+        low, high = figures["return_ci95"]
+        assert figures["episodes"] == 400 and low < figures["mean_return"] < high
+        if "exact_return" in figures:  # Monte-Carlo episodes agree with the exact return of the saved policy
+            assert abs(figures["mean_return"] - figures["exact_return"]) < 2 * (high - low)
+    cli = run_tool("cleandpo.evaluate", str(checkpoint), "--episodes", "8", cwd=tmp_path)
+    assert cli.returncode == 0 and "8 greedy episodes" in cli.stdout, cli.stderr
+
+
+def test_evaluate_rejects_what_is_not_a_checkpoint(tmp_path):
+    from cleandpo import evaluate
+
+    (tmp_path / "junk").write_text("junk")
+    with pytest.raises(ValueError, match="is not a readable checkpoint"):
+        evaluate.evaluate(str(tmp_path / "junk"))
+    with pytest.raises(ValueError, match="--episodes must be >= 1"):
+        evaluate.evaluate(str(tmp_path / "junk"), episodes=0)
