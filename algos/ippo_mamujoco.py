@@ -50,8 +50,8 @@ class Args:
     # Task
     env_id: str = "HalfCheetah"
     """the robot (scenario): `HalfCheetah`, `Hopper`, `Walker2d`, `Ant` or `Humanoid`"""
-    agent_conf: str = "3x2"
-    """the partition of the robot's joints into agents, e.g. `3x2` (see docs/envs/mamujoco.md)"""
+    agent_conf: str | None = None
+    """the partition of the robot's joints into agents, e.g. `3x2`; None is the paper's (see PAPER_PARTITIONS)"""
     agent_obsk: int = 2
     """joint hops each agent observes beyond its own joints (the paper uses 2)"""
     observation_mode: str = "obsk"
@@ -102,6 +102,7 @@ class Args:
     """the number of iterations (computed in runtime)"""
 
 
+PAPER_PARTITIONS = {"HalfCheetah": "3x2", "Hopper": "3x1", "Walker2d": "3x2", "Ant": "4x2", "Humanoid": "17x1"}
 OBS_CLIP = 10.0  # normalised observations beyond 10 standard deviations are outliers; clipping keeps inputs bounded
 
 
@@ -132,7 +133,7 @@ def check_args(args: Args) -> None:
     partitions = mamujoco.partitions()
     if args.env_id not in partitions:
         raise ValueError(f"--env-id {args.env_id!r} is not a robot of this script; valid: {', '.join(partitions)}")
-    if args.agent_conf not in partitions[args.env_id]:
+    if args.agent_conf is not None and args.agent_conf not in partitions[args.env_id]:
         raise ValueError(
             f"--agent-conf {args.agent_conf!r} is not a partition of {args.env_id}; "
             f"valid: {', '.join(partitions[args.env_id])}"
@@ -316,6 +317,7 @@ def save_gif(frames: list[np.ndarray], path: str, fps: float) -> None:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
+    args.agent_conf = args.agent_conf or PAPER_PARTITIONS[args.env_id]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size

@@ -1,0 +1,328 @@
+"""The multi-agent MuJoCo scripts (algos/dpo_mamujoco.py, algos/ippo_mamujoco.py) end to end, and their maths:
+HalfCheetah 3x2 and Hopper 3x1 runs, tracked offline from a copy outside the repository with video and checkpoint,
+determinism (in-process copies against subprocess workers), argument checks before any work, the Gaussian KL,
+log-probability and entropy against torch.distributions, the observation normaliser, and padded per-agent networks."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ALGOS = Path(__file__).resolve().parents[1] / "algos"
+SCRIPTS = ("dpo_mamujoco", "ippo_mamujoco")
+TASKS = {"HalfCheetah": ["--env-id", "HalfCheetah", "--agent-conf", "3x2"], "Hopper": ["--env-id", "Hopper"]}
+# 2 iterations of 2 copies x 16 steps; 10-step episodes so that time limits (and bootstraps) fall inside rollouts
+TINY_RUN = ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "64", "--update-epochs", "2"]
+TINY_EPISODES = ["--episode-length", "10"]
+COMMON_TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/action_std",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/kl",
+}
+PER_AGENT_DPO_TAGS = {f"dpo/{name}/agent_{i}" for name in ("kl", "beta1", "beta2") for i in range(3)}
+EXPECTED_TAGS = {"dpo_mamujoco": COMMON_TAGS | PER_AGENT_DPO_TAGS, "ippo_mamujoco": COMMON_TAGS | {"losses/clipfrac"}}
+TIMING_TAGS = ("charts/SPS", "perf/rollout_seconds", "perf/update_seconds")
+
+
+def start_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.Popen:
+    """Start a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
+    path = ALGOS / f"{script}.py"
+    if copy_out:
+        path = Path(shutil.copy(path, cwd / path.name))
+    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
+    command = [sys.executable, str(path), *args]
+    return subprocess.Popen(
+        command, cwd=cwd, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
+    stdout, stderr = process.communicate(timeout=300)
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
+def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.CompletedProcess:
+    return finish(start_script(script, args, cwd, copy_out))
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
+    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+
+
+def load_script(script: str) -> ModuleType:
+    """The script as a module (its training loop sits under `if __name__ == "__main__"`)."""
+    spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """Runs of TINY_RUN, each made once per test session and shared: every subprocess costs seconds of start-up.
+
+    HalfCheetah runs at seed 1 are the full user path: the script copied out of the repository, tracked with wandb
+    offline, recording copy 0 every iteration and saving the model. Those two start at once, in the background:
+    they spend most of their time waiting for wandb's service, not computing.
+    """
+    started: dict[tuple[str, str, int, tuple[str, ...]], tuple[Path, subprocess.Popen]] = {}
+    done: dict[tuple[str, str, int, tuple[str, ...]], Path] = {}
+
+    def start(script: str, task: str, seed: int = 1, extra: tuple[str, ...] = ()) -> None:
+        """Start a run in the background (`get` waits for it)."""
+        if (script, task, seed, extra) in started:
+            return
+        folder = tmp_path_factory.mktemp(f"{script}_{task}_{seed}")
+        full = task == "HalfCheetah" and seed == 1 and not extra
+        args = [*TASKS[task], *TINY_RUN, *TINY_EPISODES, "--seed", str(seed), *extra]
+        if full:
+            args += ["--track", "--capture-video", "--video-interval", "1", "--save-model"]
+        started[script, task, seed, extra] = folder, start_script(script, args, folder, copy_out=full)
+
+    def get(script: str, task: str, seed: int = 1, extra: tuple[str, ...] = ()) -> Path:
+        key = (script, task, seed, extra)
+        if key not in done:
+            if key not in started:
+                start(*key)
+            folder, process = started[key]
+            result = finish(process)
+            assert result.returncode == 0, result.stderr[-3000:]
+            assert "final episodic return" in result.stdout
+            done[key] = folder
+        return done[key]
+
+    for script in SCRIPTS:
+        start(script, "HalfCheetah")
+    get.start = start
+    yield get
+    for _, process in started.values():
+        if process.poll() is None:  # a failed test left its run unread
+            process.kill()
+            process.communicate()
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_both_tasks_train_and_log_the_metrics(script, task, tiny_run):
+    logged = scalars(tiny_run(script, task))
+    assert EXPECTED_TAGS[script] <= set(logged), EXPECTED_TAGS[script] - set(logged)
+    assert all(np.isfinite(v) for values in logged.values() for _, v in values)
+    # steps count joint steps of all copies: 2 iterations x 2 copies x 16 steps
+    assert [s for s, _ in logged["charts/SPS"]] == [32, 64]
+    lengths = [v for _, v in logged["charts/episodic_length"]]
+    if task == "HalfCheetah":  # never terminates: every episode is cut by the 10-step time limit
+        assert lengths == [10.0, 10.0]
+    else:  # Hopper may fall before the limit
+        assert all(1 <= v <= 10 for v in lengths)
+    assert all(v > 0 for _, v in logged["charts/action_std"])
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_run):
+    folder = tiny_run(script, "HalfCheetah")
+    assert (folder / f"{script}.py").exists()  # it ran from the copy outside the repository
+    (offline_run,) = (folder / "wandb").glob("offline-run-*")
+    assert list(offline_run.glob("*.wandb")), "wandb offline run holds no run file"
+    assert EXPECTED_TAGS[script] <= set(scalars(folder))
+
+    # interval 1 and 10-step episodes: copy 0's episodes starting in each iteration, from their first step
+    videos = sorted(folder.glob("videos/*/*.gif"))
+    assert len(videos) == 2
+    with Image.open(videos[0]) as gif:
+        assert gif.n_frames == 10 and gif.size == (240, 240)
+        assert np.asarray(gif.convert("RGB")).std() > 10, "the frame is blank"
+    assert list(offline_run.glob("files/media/videos/**/*.gif")), "the GIF was not logged to wandb"
+
+    (model,) = folder.glob("runs/*/*.cleandpo_model")
+    checkpoint = torch.load(model, weights_only=False)
+    assert checkpoint["global_step"] == 64 and checkpoint["args"]["agent_conf"] == "3x2"
+    # HalfCheetah 3x2 at obsk 2 observes 12, 13 and 11 numbers (docs/envs/mamujoco.md); 2 actions each
+    agents = load_script(script).Agents([12, 13, 11], [2, 2, 2], hidden=128)
+    agents.load_state_dict(checkpoint["agents"])
+    obs_rms = checkpoint["obs_rms"]
+    assert obs_rms["mean"].shape == (3, 13) and obs_rms["count"] > 64
+    # the padding of the smaller observations never varies: mean 0 and only the prior's vanishing variance left
+    padding = torch.zeros(3, 13, dtype=torch.bool)
+    padding[0, 12:], padding[2, 11:] = True, True
+    assert obs_rms["mean"][padding].eq(0).all() and obs_rms["var"][padding].lt(1e-5).all()
+    assert obs_rms["var"][~padding].gt(1e-5).all()
+
+
+def test_same_seed_gives_identical_scalars_with_or_without_workers_and_other_seeds_differ(tiny_run):
+    """Subprocess workers step the same copies with the same seeds, so the whole run must be the same."""
+    tiny_run.start("dpo_mamujoco", "Hopper", extra=("--num-workers", "2"))  # both at once: workers mostly wait
+    tiny_run.start("dpo_mamujoco", "Hopper", seed=2)
+    logs = [
+        {tag: values for tag, values in scalars(folder).items() if tag not in TIMING_TAGS}
+        for folder in (
+            tiny_run("dpo_mamujoco", "Hopper"),
+            tiny_run("dpo_mamujoco", "Hopper", extra=("--num-workers", "2")),
+            tiny_run("dpo_mamujoco", "Hopper", seed=2),
+        )
+    ]
+    assert logs[0] == logs[1]
+    assert logs[0]["losses/value_loss"] != logs[2]["losses/value_loss"]
+
+
+@pytest.mark.parametrize(
+    ("script", "changes", "message"),
+    [
+        ("dpo_mamujoco", {"env_id": "Swimmer"}, "--env-id 'Swimmer' is not a robot of this script; valid: HalfCheetah"),
+        ("ippo_mamujoco", {"env_id": "halfcheetah"}, "valid: HalfCheetah, Hopper, Walker2d, Ant, Humanoid"),
+        ("dpo_mamujoco", {"agent_conf": "2x2"}, "--agent-conf '2x2' is not a partition of HalfCheetah; valid: 2x3"),
+        ("ippo_mamujoco", {"env_id": "Hopper", "agent_conf": "3x2"}, "not a partition of Hopper; valid: 3x1"),
+        ("dpo_mamujoco", {"agent_obsk": -1}, "--agent-obsk must be >= 0, got -1"),
+        ("dpo_mamujoco", {"d_target": 0.0}, "--d-target must be > 0, got 0.0"),
+        ("dpo_mamujoco", {"d_target": -0.001}, "--d-target must be > 0, got -0.001"),
+        ("ippo_mamujoco", {"clip_coef": 0.0}, "--clip-coef must be > 0, got 0.0"),
+        ("dpo_mamujoco", {"observation_mode": "state"}, "--observation-mode 'state' is not valid; valid: obsk, full"),
+        ("ippo_mamujoco", {"num_workers": 9}, "--num-workers must be in [0, num_envs = 8], got 9"),
+        ("dpo_mamujoco", {"num_workers": -1}, "--num-workers must be in [0, num_envs = 8], got -1"),
+        ("ippo_mamujoco", {"episode_length": 0}, "--episode-length must be >= 1, got 0"),
+        ("dpo_mamujoco", {"delta": 1.0}, "--delta must be > 1, got 1.0"),
+    ],
+)
+def test_check_args_names_the_bad_value(script, changes, message):
+    module = load_script(script)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        module.check_args(module.Args(**changes))
+
+
+def test_bad_arguments_fail_before_any_work(tmp_path):
+    result = run_script("dpo_mamujoco", ["--env-id", "Hopper", "--agent-conf", "2x3", "--track"], tmp_path)
+    assert result.returncode != 0
+    assert "--agent-conf '2x3' is not a partition of Hopper; valid: 3x1" in result.stderr
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "wandb").exists()
+
+
+def test_defaults_are_the_papers_mamujoco_settings():
+    """REFERENCE.md sections 1 and 5: the paper's partitions, obsk 2, d_target 0.001, 15 epochs, lr 5e-4, 128 hidden."""
+    module = load_script("dpo_mamujoco")
+    assert module.PAPER_PARTITIONS == {
+        "HalfCheetah": "3x2",
+        "Hopper": "3x1",
+        "Walker2d": "3x2",
+        "Ant": "4x2",
+        "Humanoid": "17x1",
+    }
+    for script in SCRIPTS:
+        args = load_script(script).Args()
+        assert (args.env_id, args.agent_conf, args.agent_obsk, args.observation_mode) == (
+            "HalfCheetah",
+            None,
+            2,
+            "obsk",
+        )
+        assert (args.hidden_size, args.learning_rate, args.update_epochs) == (128, 5e-4, 15)
+        assert (args.gamma, args.gae_lambda, args.episode_length, args.torch_threads) == (0.99, 0.95, 1000, 1)
+    assert load_script("dpo_mamujoco").Args().d_target == 0.001
+    assert load_script("ippo_mamujoco").Args().clip_coef == 0.2
+
+
+dpo = load_script("dpo_mamujoco")
+
+
+def test_gaussian_kl_logprob_and_entropy_match_torch_distributions():
+    """Agents with 3 and 1 action dimensions (padded to 3): only each agent's own dimensions count."""
+    torch.manual_seed(0)
+    old_mean, mean, old_logstd, logstd = torch.randn(4, 7, 2, 3).unbind(0)
+    action = torch.randn(7, 2, 3)
+    mask = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
+    kl = dpo.gaussian_kl(old_mean, old_logstd, mean, logstd, mask)
+    logprob = dpo.gaussian_logprob(action, mean, logstd, mask)
+    entropy = dpo.gaussian_entropy(logstd, mask)
+    for agent, dims in ((0, 3), (1, 1)):
+        own = (slice(None), agent, slice(0, dims))
+        old = torch.distributions.Normal(old_mean[own], old_logstd[own].exp())
+        new = torch.distributions.Normal(mean[own], logstd[own].exp())
+        torch.testing.assert_close(kl[:, agent], torch.distributions.kl_divergence(old, new).sum(-1))
+        torch.testing.assert_close(logprob[:, agent], new.log_prob(action[own]).sum(-1))
+        torch.testing.assert_close(entropy[:, agent], new.entropy().sum(-1))
+    assert (kl >= 0).all()
+    torch.testing.assert_close(dpo.gaussian_kl(mean, logstd, mean, logstd, mask), torch.zeros(7, 2))
+
+
+def test_first_minibatch_gradient_is_finite_at_zero_kl():
+    agents = dpo.Agents([5, 4], [2, 1], hidden=16)
+    obs = torch.randn(9, 2, 5)
+    mean, logstd = agents.get_mean_logstd(obs)
+    kl = dpo.gaussian_kl(mean.detach(), logstd.detach(), mean, logstd, agents.action_mask)
+    ratio = torch.ones(9, 2, requires_grad=True)
+    loss, _ = dpo.dpo_policy_loss(ratio, torch.randn(9, 2), kl, torch.ones(2), torch.ones(2))
+    loss.sum().backward()
+    assert all(torch.isfinite(p.grad).all() for p in agents.actor_mean.parameters())
+
+
+def test_running_mean_std_equals_the_statistics_of_everything_seen():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, size=(n, 2, 4)) for n in (1, 5, 17, 8)]
+    batches[0][:, 1, 3] = 7.0
+    rms = dpo.RunningMeanStd((2, 4), torch.device("cpu"))
+    for batch in batches:
+        rms.update(torch.as_tensor(batch, dtype=torch.float32))
+    seen = np.concatenate(batches).astype(np.float32).astype(np.float64)
+    # the 1e-4 prior count (mean 0, var 1) shifts the result by about 1e-4 / 31
+    np.testing.assert_allclose(rms.mean.numpy(), seen.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rms.var.numpy(), seen.var(0), rtol=1e-4, atol=1e-4)
+    assert rms.count == pytest.approx(31, abs=1e-3)
+
+    x = torch.as_tensor(rng.normal(3.0, 2.0, size=(6, 2, 4)), dtype=torch.float32)
+    expected = np.clip((x.double().numpy() - rms.mean.numpy()) / np.sqrt(rms.var.numpy() + 1e-8), -10, 10)
+    np.testing.assert_allclose(rms.normalize(x).numpy(), expected, rtol=1e-5, atol=1e-5)
+    assert rms.normalize(x).dtype == torch.float32
+    far = torch.full((1, 2, 4), 1e6)
+    assert rms.normalize(far).eq(dpo.OBS_CLIP).all()
+    padding = dpo.RunningMeanStd((3,), torch.device("cpu"))
+    padding.update(torch.zeros(4, 3))  # a constant input (the padding) normalises to exactly zero
+    assert padding.normalize(torch.zeros(2, 3)).eq(0).all()
+
+
+def test_padded_agents_compute_exactly_their_own_sized_networks():
+    """Agent i of the batched network equals an MLP of its own input and output sizes; padding gets no gradient."""
+    torch.manual_seed(0)
+    obs_sizes, action_sizes = [6, 3], [2, 1]
+    agents = dpo.Agents(obs_sizes, action_sizes, hidden=8)
+    obs = torch.randn(5, 2, 6)
+    obs[:, 1, 3:] = 0.0  # what the scripts feed: agent 1's observation zero-padded to 6
+    mean, logstd = agents.get_mean_logstd(obs)
+    for i, (n_obs, n_act) in enumerate(zip(obs_sizes, action_sizes, strict=True)):
+        layers = [m for m in agents.actor_mean if isinstance(m, dpo.AgentLinear)]
+        sizes = [(n_obs, 8), (8, 8), (8, n_act)]
+        own = nn.Sequential(nn.Linear(*sizes[0]), nn.ReLU(), nn.Linear(*sizes[1]), nn.ReLU(), nn.Linear(*sizes[2]))
+        with torch.no_grad():
+            for linear, layer, (n_in, n_out) in zip(own[::2], layers, sizes, strict=True):
+                linear.weight.copy_(layer.weight[i, :n_in, :n_out].T)
+                linear.bias.copy_(layer.bias[i, :n_out])
+        torch.testing.assert_close(mean[:, i, :n_act], own(obs[:, i, :n_obs]))
+        assert mean[:, i, n_act:].eq(0).all()
+    action = torch.randn(5, 2, 2)
+    loss = dpo.gaussian_logprob(action, mean, logstd, agents.action_mask).sum()
+    loss = loss + dpo.gaussian_entropy(logstd, agents.action_mask).sum() + agents.get_value(obs).sum()
+    loss.backward()
+    first, head = agents.actor_mean[0], agents.actor_mean[4]
+    assert first.weight.grad[1, 3:].eq(0).all() and first.weight.grad[0].ne(0).any()
+    assert head.weight.grad[1, :, 1:].eq(0).all() and head.bias.grad[1, 1:].eq(0).all()
+    assert agents.actor_logstd.grad[1, 1:].eq(0).all() and agents.actor_logstd.grad[0].ne(0).all()
+    assert agents.critic[0].weight.grad[1, 3:].eq(0).all()
