@@ -51,7 +51,8 @@ class Args:
     env_id: str = "HalfCheetah"
     """the robot (scenario): `HalfCheetah`, `Hopper`, `Walker2d`, `Ant` or `Humanoid`"""
     agent_conf: str | None = None
-    """the partition of the robot's joints into agents, e.g. `3x2`; None is the paper's (see PAPER_PARTITIONS)"""
+    """the partition of the robot's joints into agents; None is the paper's: HalfCheetah and Walker2d 3x2, Hopper 3x1,
+    Ant 4x2, Humanoid 17x1 (all choices: docs/envs/mamujoco.md)"""
     agent_obsk: int = 2
     """joint hops each agent observes beyond its own joints (the paper uses 2)"""
     observation_mode: str = "obsk"
