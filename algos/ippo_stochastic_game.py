@@ -280,7 +280,6 @@ if __name__ == "__main__":
     if args.track:
         import wandb
 
-        wandb_id = checkpoint["wandb_id"] if checkpoint else wandb.util.generate_id()
         wandb.init(
             project=args.wandb_project_name,
             entity=args.wandb_entity,
@@ -288,8 +287,8 @@ if __name__ == "__main__":
             config=vars(args),
             name=run_name,
             save_code=True,
-            id=wandb_id,
-            resume="allow",
+            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
+            resume="allow" if checkpoint else None,
         )
     # a resumed run drops whatever a killed run logged after its last checkpoint
     writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
