@@ -1,0 +1,605 @@
+# DPO on SMAC maps (StarCraft II via oxwhirl/smac, or JaxMARL's SMAX); docs: docs/results/smac.md
+import os
+import random
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from cleandpo.envs import smac
+from cleandpo.vector import VectorEnv
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (networks, action sampling and environment resets)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when available"""
+    torch_threads: int = 1
+    """CPU threads for torch; one is fastest for networks this small, above all on a shared machine"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "cleandpo"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    save_model: bool = False
+    """whether to save the final model into `runs/{run_name}`"""
+    log_interval: int = 10
+    """print a progress line every this many iterations"""
+    eval_interval: int = 10
+    """run a greedy evaluation every this many iterations (and after the last)"""
+    eval_episodes: int = 32
+    """episodes of each greedy evaluation, one per copy of a separate env (equal to num_envs: no extra JIT compile)"""
+
+    # Task
+    map_name: str = "3s5z"
+    """the SMAC map (paper: 2s3z, 8m, 3s5z, 27m_vs_30m, MMM2; SMAX has no MMM2)"""
+    backend: str = "auto"
+    """`sc2` (real StarCraft II), `smax` (JaxMARL's SMAX, not comparable to SC2), or `auto` (sc2 when installed)"""
+    episode_limit: int | None = None
+    """steps until an episode is truncated; None is the backend's (SMAX 100; SMAC per map)"""
+
+    # Algorithm
+    total_timesteps: int = 2_000_000
+    """total joint environment steps of the experiment"""
+    learning_rate: float = 5e-4
+    """the learning rate of the actors' and critics' Adam optimizers"""
+    num_envs: int = 32
+    """the number of parallel environment copies"""
+    num_steps: int = 100
+    """the number of steps per copy in each rollout (32 x 100 = 3,200 per agent, MAPPO's SMAC batch)"""
+    anneal_lr: bool = False
+    """toggle learning rate annealing"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.95
+    """the lambda for the general advantage estimation"""
+    num_minibatches: int = 1
+    """the number of mini-batches (per agent; every agent's minibatch holds only its own samples)"""
+    update_epochs: int = 15
+    """the K epochs to update the policy"""
+    norm_adv: bool = True
+    """toggles advantage normalization (per agent, over its alive samples)"""
+    ent_coef: float = 0.01
+    """coefficient of the entropy bonus"""
+    max_grad_norm: float = 0.5
+    """the maximum gradient norm, clipped per agent and separately for actor and critic"""
+    hidden_size: int = 128
+    """width of the two hidden layers of every actor and critic"""
+    d_target: float = 0.02
+    """the target KL(pi_old || pi_new) per iteration that the adaptive betas steer towards"""
+    delta: float = 1.5
+    """tolerance factor: the betas change when the KL leaves [d_target / delta, d_target * delta]"""
+    omega: float = 2.0
+    """factor by which the betas are multiplied or divided"""
+    beta1_init: float = 0.01
+    """initial coefficient of the sqrt(KL) penalty"""
+    beta2_init: float = 0.01
+    """initial coefficient of the KL penalty"""
+    sqrt_penalty: bool = True
+    """keep the sqrt(KL) term; `--no-sqrt-penalty` gives the IPPO-KL ablation (beta1 = 0)"""
+
+    # to be filled in runtime
+    batch_size: int = 0
+    """the batch size per agent (computed in runtime)"""
+    minibatch_size: int = 0
+    """the mini-batch size per agent (computed in runtime)"""
+    num_iterations: int = 0
+    """the number of iterations (computed in runtime)"""
+    backend_used: str = ""
+    """the backend that runs, `auto` resolved (computed in runtime)"""
+
+
+BETA_MIN, BETA_MAX = 1e-6, 1e6  # keeps the adaptive betas finite; far outside the range the rule visits in practice
+KL_EPS = 1e-12  # d sqrt(D)/dD is infinite at D = 0, which is every iteration's first minibatch
+MASKED_LOGIT = -1e8  # finite: with -inf, p log p of an illegal action is 0 * -inf = NaN
+
+
+def check_args(args: Args) -> str:
+    """Fail before any work, naming the bad value and the valid range; returns the backend that will run."""
+    positive = ("learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm")
+    for name in positive:
+        if not getattr(args, name) > 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("delta", "omega"):
+        if not getattr(args, name) > 1:
+            raise ValueError(f"--{name} must be > 1, got {getattr(args, name)}")
+    for name in (
+        "torch_threads",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "hidden_size",
+        "log_interval",
+        "eval_interval",
+        "eval_episodes",
+    ):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
+        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    if args.ent_coef < 0:
+        raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
+    if args.episode_limit is not None and args.episode_limit < 1:
+        raise ValueError(f"--episode-limit must be >= 1 (or None for the backend's), got {args.episode_limit}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise ValueError(
+            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
+        )
+    if args.total_timesteps < batch_size:
+        raise ValueError(
+            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
+        )
+    if args.backend not in smac.BACKENDS:
+        raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
+    backend = smac.choose_backend(args.backend, args.map_name)
+    if backend == "smax":
+        maps = smac.smax_maps()
+        if args.map_name in smac.SMAC_MAPS_WITH_MEDIVACS:
+            raise ValueError(
+                f"--map-name {args.map_name!r} needs medivacs, which SMAX lacks; use --backend sc2 (StarCraft II). "
+                f"valid SMAX maps: {', '.join(maps)}"
+            )
+        if args.map_name not in maps:
+            raise ValueError(f"--map-name {args.map_name!r} is not a SMAX map; valid: {', '.join(maps)}")
+    else:
+        problems = smac.sc2_problems(args.map_name)
+        if problems:
+            raise ValueError(f"--backend sc2 cannot run --map-name {args.map_name!r}: {'; '.join(problems)}")
+    return backend
+
+
+def make_env(args: Args, num_envs: int) -> VectorEnv:
+    return VectorEnv(
+        smac.batched_env(
+            map_name=args.map_name, num_envs=num_envs, backend=args.backend_used, episode_limit=args.episode_limit
+        )
+    )
+
+
+class AgentLinear(nn.Module):
+    """N independent linear layers computed as one batched matmul: weight (N, in, out), input (N, batch, in)."""
+
+    def __init__(self, num_agents: int, in_features: int, out_features: int, std: float = np.sqrt(2)):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_agents, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(num_agents, out_features))
+        for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
+            torch.nn.init.orthogonal_(agent_weight.T, std)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+
+
+def agent_mlp(num_agents: int, in_features: int, hidden: int, out_features: int, head_std: float) -> nn.Sequential:
+    return nn.Sequential(
+        AgentLinear(num_agents, in_features, hidden),
+        nn.ReLU(),
+        AgentLinear(num_agents, hidden, hidden),
+        nn.ReLU(),
+        AgentLinear(num_agents, hidden, out_features, std=head_std),
+    )
+
+
+class Agents(nn.Module):
+    """Every agent's own actor and critic; no parameter is shared, the agent axis just batches the arithmetic.
+
+    Inputs are (..., N, obs) like the buffers; inside, the agent axis goes first, the layout a batched matmul reads.
+    """
+
+    def __init__(self, num_agents: int, obs_size: int, num_actions: int, hidden: int):
+        super().__init__()
+        self.critic = agent_mlp(num_agents, obs_size, hidden, 1, head_std=1.0)
+        self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
+
+    @staticmethod
+    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+        flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
+        return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._run(self.critic, obs).squeeze(-1)
+
+    def get_logprobs(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities of all actions, (..., N, A), illegal ones ~ MASKED_LOGIT: what the analytic KL needs."""
+        logits = torch.where(action_mask, self._run(self.actor, obs), MASKED_LOGIT)
+        return torch.log_softmax(logits, dim=-1)
+
+
+def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
+    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for p in params:
+        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
+    return norms
+
+
+def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], update: torch.Tensor) -> None:
+    """`optimizer.step()` for the agents where `update` (N,) is True; the others keep parameters and Adam moments.
+
+    A zero gradient is not enough: Adam's momentum would still move an agent that had no alive sample.
+    """
+    if update.all():
+        optimizer.step()
+        return
+    frozen = ~update
+    kept = [
+        (p, p.data[frozen].clone(), {k: v[frozen].clone() for k, v in optimizer.state[p].items() if k != "step"})
+        for p in params
+    ]
+    optimizer.step()
+    for p, data, moments in kept:
+        p.data[frozen] = data
+        for key, value in moments.items():
+            optimizer.state[p][key][frozen] = value
+
+
+def masked_mean(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Per-agent mean over the samples where `weight` (batch, N) is 1, i.e. the agent was alive; 0 where none is."""
+    return (x * weight).sum(0) / weight.sum(0).clamp(min=1.0)
+
+
+def masked_categorical_kl(
+    old_logprobs: torch.Tensor, new_logprobs: torch.Tensor, action_mask: torch.Tensor
+) -> torch.Tensor:
+    """KL(pi_old || pi_new) summed over the legal actions of each sample; illegal actions contribute exactly 0."""
+    return torch.where(action_mask, old_logprobs.exp() * (old_logprobs - new_logprobs), 0.0).sum(-1)
+
+
+def masked_entropy(logprobs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+    """Entropy over the legal actions of each sample."""
+    return -torch.where(action_mask, logprobs.exp() * logprobs, 0.0).sum(-1)
+
+
+def dpo_policy_loss(
+    ratio: torch.Tensor,
+    advantages: torch.Tensor,
+    kl: torch.Tensor,
+    alive: torch.Tensor,
+    beta1: torch.Tensor,
+    beta2: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-agent DPO loss over alive samples, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL."""
+    num_agents = ratio.shape[-1]
+    mean_kl = masked_mean(kl, alive).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative
+    surrogate = masked_mean(ratio * advantages, alive) / num_agents
+    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
+
+
+def adapt_betas(
+    beta1: torch.Tensor,
+    beta2: torch.Tensor,
+    kl: torch.Tensor,
+    active: torch.Tensor,
+    d_target: float,
+    delta: float,
+    omega: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega.
+
+    Agents not `active` (no alive sample in the batch, so no measured KL) keep their betas.
+    """
+    factor = torch.ones_like(kl)
+    factor[active & (kl > d_target * delta)] = omega
+    factor[active & (kl < d_target / delta)] = 1.0 / omega
+    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
+
+
+def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage."""
+    if not torch.isfinite(value).all():
+        raise FloatingPointError(
+            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
+        )
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    args.backend_used = check_args(args)
+    args.batch_size = int(args.num_envs * args.num_steps)
+    args.minibatch_size = int(args.batch_size // args.num_minibatches)
+    args.num_iterations = args.total_timesteps // args.batch_size
+    run_name = f"{args.backend_used}_{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    writer = SummaryWriter(f"runs/{run_name}")
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    # env setup: a separate instance for the greedy evaluations, so that they never cut a training episode
+    envs = make_env(args, args.num_envs)
+    eval_envs = make_env(args, args.eval_episodes)
+    agent_ids = envs.agents
+    num_agents = len(agent_ids)
+    obs_size = envs.single_observation_spaces[agent_ids[0]].shape[0]
+    num_actions = envs.single_action_spaces[agent_ids[0]].n
+
+    agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
+    actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
+    beta2 = torch.full((num_agents,), args.beta2_init, device=device)
+
+    # ALGO Logic: storage setup, axes (step, env, agent, ...)
+    obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
+    masks = torch.zeros((args.num_steps, args.num_envs, num_agents, num_actions), dtype=torch.bool, device=device)
+    alives = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    actions = torch.zeros((args.num_steps, args.num_envs, num_agents), dtype=torch.long, device=device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs, num_agents, num_actions), device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+
+    def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=dtype, device=device)
+
+    def evaluate() -> tuple[float, float]:
+        """Greedy joint policy (each agent's most probable legal action): mean team return and win rate.
+
+        Every copy of `eval_envs` plays one episode from a reset; copies that finish early idle in their next one.
+        The env's random stream continues from one evaluation to the next, so each sees new battles.
+        """
+        eval_obs, eval_infos = eval_envs.reset()
+        finished = np.zeros(eval_envs.num_envs, dtype=bool)
+        episode_return = np.zeros(eval_envs.num_envs)
+        won = np.zeros(eval_envs.num_envs, dtype=bool)
+        while not finished.all():
+            with torch.no_grad():
+                greedy = agents.get_logprobs(to_tensor(eval_obs), to_tensor(eval_infos["action_mask"], torch.bool))
+            greedy_np = greedy.argmax(-1).cpu().numpy()
+            eval_obs, _, _, _, eval_infos = eval_envs.step({a: greedy_np[:, i] for i, a in enumerate(agent_ids)})
+            first = eval_infos["done"] & ~finished
+            episode_return[first] = eval_infos["episode_return"][first]
+            won[first] = eval_infos["battle_won"][first]
+            finished |= eval_infos["done"]
+        return float(episode_return.mean()), float(won.mean())
+
+    # TRY NOT TO MODIFY: start the game
+    global_step = 0
+    start_time = time.time()
+    next_obs_np, next_infos = envs.reset(seed=args.seed)
+    next_obs = to_tensor(next_obs_np)
+    next_mask, next_alive = to_tensor(next_infos["action_mask"], torch.bool), to_tensor(next_infos["alive"])
+    next_done = torch.zeros((args.num_envs, num_agents), device=device)
+    eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
+    mean_return = win_rate = eval_return = eval_win_rate = float("nan")
+
+    for iteration in range(1, args.num_iterations + 1):
+        if args.anneal_lr:
+            frac = 1.0 - (iteration - 1.0) / args.num_iterations
+            for optimizer in (actor_optimizer, critic_optimizer):
+                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+
+        rollout_start = time.time()
+        env_seconds = 0.0
+        episode_returns, episode_lengths, episode_wins = [], [], []
+        for step in range(0, args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            masks[step] = next_mask
+            alives[step] = next_alive
+            dones[step] = next_done
+
+            # ALGO LOGIC: action logic
+            with torch.no_grad():
+                all_logprobs = agents.get_logprobs(next_obs, next_mask)
+                action = torch.distributions.Categorical(logits=all_logprobs).sample()
+                values[step] = agents.get_value(next_obs)
+            actions[step] = action
+            logprobs[step] = all_logprobs
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            action_np = action.cpu().numpy()
+            env_start = time.time()
+            next_obs_np, reward, terminations, truncations, infos = envs.step(
+                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
+            )
+            env_seconds += time.time() - env_start
+            rewards[step] = to_tensor(reward)
+            terminated, truncated = to_tensor(terminations), to_tensor(truncations)
+            if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
+                final_obs = to_tensor(infos["final_obs"])
+                # a finished copy's `alive` info already describes its next episode; the contract gives a dead
+                # agent an all-zero observation, so that tells who was still alive at the time limit
+                final_alive = (final_obs != 0).any(-1).float()
+                with torch.no_grad():
+                    final_values = agents.get_value(final_obs)
+                rewards[step] += args.gamma * final_values * truncated * (1 - terminated) * final_alive
+            next_obs = to_tensor(next_obs_np)
+            next_mask, next_alive = to_tensor(infos["action_mask"], torch.bool), to_tensor(infos["alive"])
+            # an agent's own trajectory ends at its death: its critic never learns the value of being dead
+            next_done = torch.maximum(torch.maximum(terminated, truncated), 1 - next_alive)
+            done = infos["done"]
+            episode_returns += infos["episode_return"][done].tolist()
+            episode_lengths += infos["episode_length"][done].tolist()
+            episode_wins += infos["battle_won"][done].tolist()
+
+        if episode_returns:
+            mean_return, win_rate = np.mean(episode_returns), np.mean(episode_wins)
+            writer.add_scalar("charts/episodic_return", mean_return, global_step)
+            writer.add_scalar("charts/episodic_length", np.mean(episode_lengths), global_step)
+            writer.add_scalar("charts/win_rate", win_rate, global_step)
+
+        # bootstrap value if not done
+        with torch.no_grad():
+            next_value = agents.get_value(next_obs)
+            advantages = torch.zeros_like(rewards)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch, keeping the agent axis: (batch, agent, ...)
+        b_obs = obs.reshape(-1, num_agents, obs_size)
+        b_masks = masks.reshape(-1, num_agents, num_actions)
+        b_alives = alives.reshape(-1, num_agents)
+        b_logprobs = logprobs.reshape(-1, num_agents, num_actions)
+        b_actions = actions.reshape(-1, num_agents)
+        b_advantages = advantages.reshape(-1, num_agents)
+        b_returns = returns.reshape(-1, num_agents)
+
+        # Optimizing the policy and value network
+        update_start = time.time()
+        b_inds = np.arange(args.batch_size)
+        for _epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
+            for start in range(0, args.batch_size, args.minibatch_size):
+                mb_inds = b_inds[start : start + args.minibatch_size]
+                mb_masks, mb_alive = b_masks[mb_inds], b_alives[mb_inds]
+                new_logprobs = agents.get_logprobs(b_obs[mb_inds], mb_masks)  # the stored masks, not fresh ones
+                newvalue = agents.get_value(b_obs[mb_inds])
+                mb_old_logprobs = b_logprobs[mb_inds]
+                mb_actions = b_actions[mb_inds].unsqueeze(-1)
+                logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
+                ratio = logratio.exp()
+                entropy = masked_entropy(new_logprobs, mb_masks)
+
+                with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    approx_kl = masked_mean((ratio - 1) - logratio, mb_alive).mean()
+
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    adv_mean = masked_mean(mb_advantages, mb_alive)
+                    adv_std = masked_mean((mb_advantages - adv_mean) ** 2, mb_alive).sqrt()
+                    mb_advantages = (mb_advantages - adv_mean) / (adv_std + 1e-8)
+
+                # Policy loss: DPO, per agent
+                kl = masked_categorical_kl(mb_old_logprobs, new_logprobs, mb_masks)
+                pg_loss, mb_kl = dpo_policy_loss(ratio, mb_advantages, kl, mb_alive, beta1, beta2)
+
+                # Value loss, per agent, over its alive samples only (like the policy and entropy terms)
+                v_loss = 0.5 * masked_mean((newvalue - b_returns[mb_inds]) ** 2, mb_alive)
+
+                # agents' losses are summed: their parameters are disjoint, so each gets only its own gradient
+                entropy_loss = masked_mean(entropy, mb_alive)
+                loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
+                check_finite("loss", loss, iteration, global_step)
+
+                actor_optimizer.zero_grad()
+                critic_optimizer.zero_grad()
+                loss.backward()
+                check_finite(
+                    "actor gradient norm",
+                    clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
+                    iteration,
+                    global_step,
+                )
+                check_finite(
+                    "critic gradient norm",
+                    clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
+                    iteration,
+                    global_step,
+                )
+                has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
+                step_agents(actor_optimizer, actor_params, has_samples)
+                step_agents(critic_optimizer, critic_params, has_samples)
+
+        # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over its alive samples of the batch
+        with torch.no_grad():
+            batch_kl = masked_categorical_kl(b_logprobs, agents.get_logprobs(b_obs, b_masks), b_masks)
+            iteration_kl = masked_mean(batch_kl, b_alives)
+        active = b_alives.sum(0) > 0
+        check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
+        for i in range(num_agents):
+            if active[i]:  # an agent dead all batch long has no KL to report
+                writer.add_scalar(f"dpo/kl/agent_{i}", iteration_kl[i].item(), global_step)
+            writer.add_scalar(f"dpo/beta1/agent_{i}", beta1[i].item(), global_step)
+            writer.add_scalar(f"dpo/beta2/agent_{i}", beta2[i].item(), global_step)
+        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, active, args.d_target, args.delta, args.omega)
+        if not args.sqrt_penalty:
+            beta1 = torch.zeros_like(beta1)
+        update_seconds = time.time() - update_start
+
+        eval_start = time.time()
+        if iteration % args.eval_interval == 0 or iteration == args.num_iterations:
+            eval_return, eval_win_rate = evaluate()
+            writer.add_scalar("eval/episodic_return", eval_return, global_step)
+            writer.add_scalar("eval/win_rate", eval_win_rate, global_step)
+            writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
+        sps = int(global_step / (time.time() - start_time))
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
+        writer.add_scalar("perf/env_seconds", env_seconds, global_step)
+        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
+        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
+            print(
+                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
+                f"episodic_return={mean_return:.3f} win_rate={win_rate:.2f} eval_win_rate={eval_win_rate:.2f} "
+                f"kl={iteration_kl.mean().item():.4f} beta1={beta1.mean().item():.3g}",
+                flush=True,
+            )
+
+    if args.save_model:
+        model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
+        checkpoint = {
+            "agents": agents.state_dict(),
+            "actor_optimizer": actor_optimizer.state_dict(),
+            "critic_optimizer": critic_optimizer.state_dict(),
+            "beta1": beta1,
+            "beta2": beta2,
+            "args": vars(args),
+            "global_step": global_step,
+        }
+        with tempfile.NamedTemporaryFile(dir=os.path.dirname(model_path), delete=False) as tmp:
+            torch.save(checkpoint, tmp)  # write then rename, so a kill never leaves a torn file
+        os.replace(tmp.name, model_path)
+        print(f"model saved to {model_path}")
+
+    print(
+        f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "
+        f"greedy evaluation: return {eval_return:.3f}, win rate {eval_win_rate:.2f} over {args.eval_episodes} episodes"
+    )
+    envs.close()
+    eval_envs.close()
+    writer.close()
