@@ -156,6 +156,10 @@ class ParallelView(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
+        for agent, action in actions.items():  # name single-copy shapes here, before the batch axis is added
+            space = self.batched.action_space(agent) if agent in self.possible_agents else None
+            if space is not None and np.shape(action) != space.shape:
+                raise ValueError(f"action of {agent!r} has shape {np.shape(action)}; expected {space.shape}")
         batched_actions = {agent: np.asarray(action)[None] for agent, action in actions.items()}
         obs, rewards, terms, truncs, infos = self.batched.step(batched_actions)
         agents = self.agents

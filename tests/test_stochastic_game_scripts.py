@@ -2,6 +2,7 @@
 
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -225,3 +226,23 @@ def test_resume_rejects_foreign_or_corrupt_checkpoints(make_file, message, tmp_p
     make_file(path)
     result = run_script("dpo_stochastic_game", ["--resume", str(path)], tmp_path)
     assert result.returncode != 0 and message in result.stderr
+
+
+def test_a_numerical_fault_stops_training_with_where_and_when(tmp_path):
+    """Rewards near float32's limit overflow the returns to inf: the run must stop, naming the quantity and step."""
+    game = StochasticGame.generate(seed=0, num_states=3, num_agents=2, num_actions=2)
+    np.savez(tmp_path / "overflow.npz", reward=np.full_like(game.reward, 3e38), transition=game.transition)
+    args = [
+        "--game-path",
+        str(tmp_path / "overflow.npz"),
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "3",
+        "--total-timesteps",
+        "60",
+    ]
+    result = run_script("dpo_stochastic_game", args, tmp_path)
+    assert result.returncode != 0
+    assert "FloatingPointError" in result.stderr
+    assert re.search(r"became non-finite .* at iteration 1, global_step 6", result.stderr), result.stderr[-2000:]

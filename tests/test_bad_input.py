@@ -1,0 +1,142 @@
+"""Every row of the bad-input table in docs/reliability.md: the case raises, and the user sees the documented message.
+
+The table is the documentation; this test keeps it true. Each row's id maps to a trigger below, and the message
+column must appear in the error the trigger raises.
+"""
+
+import importlib.util
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "reliability.md"
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "algos" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def script_args(name: str, **changes):
+    module = load_script(name)
+    args = module.Args()
+    for field, value in changes.items():
+        setattr(args, field, value)
+    module.check_args(args)
+
+
+def stochastic_step(action):
+    from cleandpo.envs import stochastic_game
+
+    env = stochastic_game.parallel_env(num_states=4, num_agents=2, num_actions=5)
+    env.reset(seed=0)
+    env.step({"agent_0": action, "agent_1": 0})
+
+
+def finished_step():
+    from cleandpo.envs import stochastic_game
+
+    env = stochastic_game.parallel_env(num_states=2, num_agents=2, num_actions=2)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step({"agent_0": 0, "agent_1": 0})
+
+
+def mujoco_step(action):
+    from cleandpo.envs import mamujoco
+
+    env = mamujoco.parallel_env(scenario="Hopper", agent_conf="3x1", agent_obsk=1)
+    env.reset(seed=0)
+    env.step({"agent_0": action, "agent_1": np.zeros(1, np.float32), "agent_2": np.zeros(1, np.float32)})
+
+
+def bad_table():
+    from cleandpo.envs.stochastic_game import StochasticGame
+
+    transition = np.full((2, 2, 2, 2), 0.6)
+    StochasticGame.from_arrays(np.zeros((2, 2, 2)), transition)
+
+
+def checkpoint_of(tmp_path: Path, content) -> None:
+    path = tmp_path / "model.cleandpo_model"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        torch.save(content, path)
+    module = load_script("dpo_stochastic_game")
+    module.load_checkpoint(str(path), module.Args())
+
+
+def smac_env(**kwargs):
+    pytest.importorskip("jaxmarl", reason="SMAX needs the smax extra (jax, jaxmarl)")
+    from cleandpo.envs import smac
+
+    smac.batched_env(**kwargs)
+
+
+TRIGGERS = {
+    "mpe-task": lambda tmp: __import__("cleandpo.envs.mpe", fromlist=["x"]).batched_env(task="simple_tag"),
+    "mpe-agents": lambda tmp: __import__("cleandpo.envs.mpe", fromlist=["x"]).batched_env(
+        task="line_control", num_agents=1
+    ),
+    "mpe-episode-length": lambda tmp: __import__("cleandpo.envs.mpe", fromlist=["x"]).batched_env(episode_length=0),
+    "mujoco-scenario": lambda tmp: __import__("cleandpo.envs.mamujoco", fromlist=["x"]).parallel_env(
+        scenario="Swimmer", agent_conf="2x1"
+    ),
+    "mujoco-partition": lambda tmp: __import__("cleandpo.envs.mamujoco", fromlist=["x"]).parallel_env(
+        scenario="HalfCheetah", agent_conf="4x2"
+    ),
+    "mujoco-obsk": lambda tmp: __import__("cleandpo.envs.mamujoco", fromlist=["x"]).parallel_env(
+        scenario="Hopper", agent_conf="3x1", agent_obsk=-1
+    ),
+    "smac-map": lambda tmp: smac_env(map_name="4z_vs_9b", backend="smax"),
+    "smac-mmm2": lambda tmp: smac_env(map_name="MMM2", backend="smax"),
+    "smac-backend": lambda tmp: smac_env(map_name="3s5z", backend="starcraft"),
+    "game-rows": lambda tmp: bad_table(),
+    "game-episode-length": lambda tmp: __import__(
+        "cleandpo.envs.stochastic_game", fromlist=["x"]
+    ).StochasticGame.generate(num_states=3, num_agents=2, num_actions=2, horizon=0),
+    "d-target": lambda tmp: script_args("dpo_stochastic_game", d_target=0.0),
+    "delta": lambda tmp: script_args("dpo_stochastic_game", delta=1.0),
+    "omega": lambda tmp: script_args("dpo_stochastic_game", omega=0.9),
+    "learning-rate": lambda tmp: script_args("ippo_stochastic_game", learning_rate=0.0),
+    "num-envs": lambda tmp: script_args("dpo_stochastic_game", num_envs=0),
+    "minibatches": lambda tmp: script_args("dpo_stochastic_game", num_minibatches=3),
+    "total-steps": lambda tmp: script_args("dpo_stochastic_game", total_timesteps=100),
+    "env-id": lambda tmp: script_args("dpo_stochastic_game", env_id="simple_spread"),
+    "action-range": lambda tmp: stochastic_step(7),
+    "action-dtype": lambda tmp: stochastic_step(1.0),
+    "action-shape": lambda tmp: stochastic_step(np.array([1, 2])),
+    "action-nan": lambda tmp: mujoco_step(np.array([np.nan], np.float32)),
+    "finished": lambda tmp: finished_step(),
+    "checkpoint-script": lambda tmp: checkpoint_of(tmp, {"script": "ippo_mpe.py", "args": {}}),
+    "checkpoint-corrupt": lambda tmp: checkpoint_of(tmp, b"PK\x03\x04 truncated"),
+}
+
+
+def documented_rows() -> dict[str, str]:
+    """id -> message from the table rows `| id | case | message |` of docs/reliability.md."""
+    rows = {}
+    for line in DOC.read_text().splitlines():
+        match = re.match(r"\|\s*`([a-z0-9-]+)`\s*\|[^|]*\|\s*`(.+)`\s*\|\s*$", line)
+        if match:
+            rows[match.group(1)] = match.group(2)
+    return rows
+
+
+def test_every_documented_case_has_a_trigger_and_back():
+    assert set(documented_rows()) == set(TRIGGERS)
+
+
+@pytest.mark.parametrize("case", sorted(TRIGGERS))
+def test_bad_input_gives_the_documented_message(case, tmp_path):
+    message = documented_rows()[case]
+    with pytest.raises((ValueError, RuntimeError)) as error:
+        TRIGGERS[case](tmp_path)
+    assert message in str(error.value), f"{case}: documented {message!r}, got {str(error.value)!r}"
