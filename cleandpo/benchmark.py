@@ -3,7 +3,9 @@
 Every run gets its own folder ``OUT/<task>/<algo>/seed_<seed>/`` and runs with that folder as its working directory,
 so its TensorBoard logs land in ``runs/`` there; when it finishes its scalars are exported to ``scalars.csv`` (columns
 ``tag,step,value``), which is what `cleandpo.plot` reads. A run whose ``scalars.csv`` exists is skipped, so an
-interrupted benchmark continues where it stopped. ``--dry-run`` prints the commands instead (for a cluster scheduler).
+interrupted benchmark continues where it stopped (delete the run's ``claimed`` file if it was killed mid-run); a run
+is claimed atomically before it starts, so several benchmark processes can share one results folder.
+``--dry-run`` prints the commands instead (for a cluster scheduler).
 
 Example (the stochastic-game figure of docs/results/stochastic_game.md)::
 
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import shlex
 import subprocess
 import sys
@@ -98,9 +101,20 @@ def export_scalars(run_folder: Path) -> Path:
     return path
 
 
-def execute(run: Run) -> tuple[Run, int, float]:
-    """Run one script in its folder; returns (run, exit code, seconds)."""
+def claim(run: Run) -> bool:
+    """Atomically mark `run` as taken, so benchmark processes (or machines) sharing the folder split the work."""
     run.folder.mkdir(parents=True, exist_ok=True)
+    try:
+        os.close(os.open(run.folder / "claimed", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+    except FileExistsError:
+        return False
+    return True
+
+
+def execute(run: Run) -> tuple[Run, int | None, float]:
+    """Run one script in its folder; returns (run, exit code or None when another process took it, seconds)."""
+    if (run.folder / "scalars.csv").exists() or not claim(run):
+        return run, None, 0.0
     start = time.time()
     with open(run.folder / "stdout.log", "w") as log:
         log.write(shlex.join(run.command) + "\n")
@@ -108,6 +122,8 @@ def execute(run: Run) -> tuple[Run, int, float]:
         code = subprocess.call(run.command, cwd=run.folder, stdout=log, stderr=subprocess.STDOUT)
     if code == 0:
         export_scalars(run.folder)
+    else:  # release the claim so that a later invocation retries the failed run
+        (run.folder / "claimed").unlink(missing_ok=True)
     return run, code, time.time() - start
 
 
@@ -142,8 +158,11 @@ def main(argv: list[str] | None = None) -> int:
         futures = [pool.submit(execute, run) for run in todo]
         for done, future in enumerate(as_completed(futures), 1):
             run, code, seconds = future.result()
-            status = "ok" if code == 0 else f"FAILED (exit {code}, see {run.folder / 'stdout.log'})"
-            failed += code != 0
+            if code is None:
+                status = "taken by another benchmark process"
+            else:
+                status = "ok" if code == 0 else f"FAILED (exit {code}, see {run.folder / 'stdout.log'})"
+            failed += code not in (0, None)
             print(
                 f"[{done}/{len(todo)}] {run.task} {run.algo} seed {run.seed}: {status} in {seconds:.0f} s", flush=True
             )
