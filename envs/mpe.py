@@ -335,6 +335,29 @@ class MPEEnv(BatchedEnv):
         obs[..., end::2], obs[..., end + 1 :: 2] = other_dx, other_dy
         return {agent: obs[:, i] for i, agent in enumerate(self.possible_agents)}
 
+    def get_state(self) -> dict:
+        """Positions, velocities, landmarks, steps and random streams of every copy, for checkpoints."""
+        return {
+            "positions": self.positions.copy(),
+            "velocities": self.velocities.copy(),
+            "landmarks": self.landmarks.copy(),
+            "t": self.t.copy(),
+            "rngs": None if self._rngs is None else [rng.bit_generator.state for rng in self._rngs],
+        }
+
+    def set_state(self, state: dict) -> None:
+        if state["positions"].shape != self.positions.shape:
+            raise ValueError(f"saved state has positions {state['positions'].shape}, this env {self.positions.shape}")
+        self.positions, self.velocities = state["positions"].copy(), state["velocities"].copy()
+        self.landmarks, self.t = state["landmarks"].copy(), state["t"].copy()
+        self._rngs = None
+        if state["rngs"] is not None:
+            self._rngs = []
+            for saved in state["rngs"]:
+                rng = np.random.default_rng()
+                rng.bit_generator.state = saved
+                self._rngs.append(rng)
+
     def state(self) -> np.ndarray:
         """Global state of every copy, (E, 4N + 2L) float32: all positions, all velocities, all landmarks."""
         return np.concatenate(
