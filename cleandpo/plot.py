@@ -144,6 +144,7 @@ def plot(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     tasks = sorted(curves)
     all_algos = sorted({algo for algos in curves.values() for algo in algos})
@@ -159,6 +160,7 @@ def plot(
             ax.axhline(hline, color="black", linestyle="--", linewidth=1, label=hline_label or None)
         ax.set_title(task if not title else f"{title}: {task}")
         ax.set_xlabel("environment steps (joint)")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
