@@ -3,7 +3,8 @@
 The figure follows the paper's layout: one panel per task, algorithms as colours, the mean over seeds with a 95%
 bootstrap confidence band. The table gives, per task and algorithm, the final score (mean of each run's last
 `--final-fraction` of logged points) as mean and IQM with 95% bootstrap intervals, normalised per task when reference
-scores are given. ``--marl-eval`` also writes the runs in marl-eval's JSON layout.
+scores are given; it is printed and written to ``<out>_table.md``. ``--marl-eval`` also writes the runs in
+marl-eval's JSON layout.
 
 Example::
 
@@ -212,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     for path in plot(curves, args.metric, out, args.hline, args.hline_label, args.title):
         print(f"wrote {path}")
     table = markdown_table(aggregate_table(final_scores(curves, args.final_fraction), references))
-    out.with_suffix(".md").write_text(table + "\n")
+    table_path = out.parent / f"{out.name}_table.md"  # beside the figure, never over a page of the same name
+    table_path.write_text(table + "\n")
     print(table)
     if args.marl_eval:
         args.marl_eval.write_text(json.dumps(marl_eval_json(curves, args.metric, args.root.name), indent=1))
