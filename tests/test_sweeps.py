@@ -20,6 +20,32 @@ TINY = {  # appended after the sweep's own arguments (the last value of an optio
     "iql_stochastic_game": [*TINY_GAME, "--total-timesteps", "60", "--learning-starts", "20", "--eval-frequency", "20"],
     "dpo_mpe": ["--num-envs", "2", "--num-steps", "10", "--total-timesteps", "40", "--episode-length", "5"],
     "ippo_mpe": ["--num-envs", "2", "--num-steps", "10", "--total-timesteps", "40", "--episode-length", "5"],
+    "dpo_mamujoco": ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32", "--episode-length", "10"],
+    "ippo_mamujoco": ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32", "--episode-length", "10"],
+    "dpo_smac": [
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "10",
+        "--total-timesteps",
+        "20",
+        "--episode-limit",
+        "10",
+        "--eval-episodes",
+        "2",
+    ],
+    "ippo_smac": [
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "10",
+        "--total-timesteps",
+        "20",
+        "--episode-limit",
+        "10",
+        "--eval-episodes",
+        "2",
+    ],
 }
 
 
