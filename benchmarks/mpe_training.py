@@ -2,86 +2,230 @@
 
 Each script runs as a user would run it (a subprocess in a scratch folder) with its default configuration and a short
 fixed budget; the figures come from what the script logs to TensorBoard: `charts/SPS` at the end of the run (joint
-environment steps per second, everything included after start-up), and the per-iteration `perf/update_seconds`
-(the update epochs, plus DPO's beta step) and `perf/rollout_seconds`, as medians over the run's iterations after the
-first. The scripts alternate over a few rounds, swapping their order every round, and the medians over rounds are
-reported, since the machine may be shared; the load average is printed with them.
+environment steps per second, everything after start-up included) and the per-iteration `perf/update_seconds` (the
+update epochs, plus DPO's beta step) and `perf/rollout_seconds`, as medians over the iterations after the first.
 
-    python benchmarks/mpe_training.py [--total-timesteps 24000] [--rounds 3] [--env-id simple_spread]
+Two measurements per round, because the machine may be shared and its load changes from minute to minute:
+- throughput: DPO alone, then IPPO alone (the order swapped every round);
+- update-time ratio: DPO and IPPO at the same time, one core each, so that both see the same load; the ratio is
+  DPO's median update time over IPPO's.
+Medians over rounds are reported, with the load average seen during the runs.
+
+A third, quieter measurement times the update alone in this process: each script's networks, optimisers and loss
+functions (imported from the script) on one synthetic batch of the default size, the update epochs written out as the
+scripts write them, DPO's and IPPO's updates interleaved one after the other many times. Keep `_update` in step with
+the scripts' update loop if you change it.
+
+`--also ARGS` times one more dpo_mpe.py configuration alone in every round (e.g. `--update-epochs 4`), to show how
+much of the default's time the paper's 15 epochs of 128-wide networks take.
+
+    python benchmarks/mpe_training.py [--total-timesteps 24000] [--rounds 3] [--update-repeats 20] [--also ARGS]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import shlex
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_mpe", "ippo_mpe")
 
 
-def run_once(script: str, total_timesteps: int, env_id: str, seed: int) -> dict[str, float]:
-    """One run of `script`; returns its final SPS and median per-iteration update and rollout seconds."""
-    with tempfile.TemporaryDirectory() as folder:
-        command = [sys.executable, str(ALGOS / f"{script}.py"), "--env-id", env_id]
-        command += ["--total-timesteps", str(total_timesteps), "--seed", str(seed)]
-        result = subprocess.run(command, cwd=folder, capture_output=True, text=True)
-        if result.returncode != 0:
-            raise RuntimeError(f"{' '.join(command)} failed:\n{result.stderr[-3000:]}")
-        (event_file,) = Path(folder).glob("runs/*/events.out.tfevents.*")
-        accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
-        accumulator.Reload()
-        series = {tag: [e.value for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
-    if len(series["perf/update_seconds"]) < 2:
-        raise ValueError(f"--total-timesteps {total_timesteps} gives fewer than 2 iterations; raise it")
-    return {
-        "sps": series["charts/SPS"][-1],
-        "update": float(np.median(series["perf/update_seconds"][1:])),  # the first iteration pays warm-up
-        "rollout": float(np.median(series["perf/rollout_seconds"][1:])),
-    }
+def run(
+    scripts: tuple[str, ...], total_timesteps: int, env_id: str, seed: int, extra: list[str] | None = None
+) -> dict[str, dict[str, float]]:
+    """Run `scripts` at the same time; per script its final SPS and median update and rollout seconds per iteration."""
+    with tempfile.TemporaryDirectory() as scratch:
+        processes = {}
+        for script in scripts:
+            folder = Path(scratch) / script
+            folder.mkdir()
+            command = [sys.executable, str(ALGOS / f"{script}.py"), "--env-id", env_id]
+            command += ["--total-timesteps", str(total_timesteps), "--seed", str(seed), *(extra or [])]
+            processes[script] = (
+                subprocess.Popen(command, cwd=folder, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True),
+                folder,
+            )
+        results = {}
+        for script, (process, folder) in processes.items():
+            _, stderr = process.communicate()
+            if process.returncode != 0:
+                raise RuntimeError(f"{script} failed:\n{stderr[-3000:]}")
+            (event_file,) = folder.glob("runs/*/events.out.tfevents.*")
+            accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
+            accumulator.Reload()
+            series = {tag: [e.value for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+            if len(series["perf/update_seconds"]) < 2:
+                raise ValueError(f"--total-timesteps {total_timesteps} gives fewer than 2 iterations; raise it")
+            results[script] = {
+                "sps": series["charts/SPS"][-1],
+                "update": float(np.median(series["perf/update_seconds"][1:])),  # the first iteration warms up
+                "rollout": float(np.median(series["perf/rollout_seconds"][1:])),
+            }
+    return results
+
+
+def _load(script: str):
+    spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _update(script: str, seed: int = 0):
+    """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
+    module = _load(script)
+    args = module.Args()
+    torch.manual_seed(seed)
+    num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
+    actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    b_obs = torch.randn(batch_size, num_agents, obs_size)
+    with torch.no_grad():
+        b_logprobs = agents.get_logprobs(b_obs)
+    b_actions = torch.distributions.Categorical(logits=b_logprobs).sample()
+    b_advantages, b_returns = torch.randn(batch_size, num_agents), torch.randn(batch_size, num_agents)
+    dpo = script.startswith("dpo")
+    betas = [torch.full((num_agents,), args.beta1_init), torch.full((num_agents,), args.beta2_init)] if dpo else []
+
+    def update() -> None:
+        clipfracs = []
+        b_inds = np.arange(batch_size)
+        for _epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)
+            for start in range(0, batch_size, minibatch_size):
+                mb_inds = b_inds[start : start + minibatch_size]
+                new_logprobs = agents.get_logprobs(b_obs[mb_inds])
+                newvalue = agents.get_value(b_obs[mb_inds])
+                mb_old_logprobs = b_logprobs[mb_inds]
+                mb_actions = b_actions[mb_inds].unsqueeze(-1)
+                logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
+                ratio = logratio.exp()
+                entropy = -(new_logprobs.exp() * new_logprobs).sum(-1)
+                with torch.no_grad():
+                    _approx_kl = ((ratio - 1) - logratio).mean()
+                    if not dpo:
+                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
+                        _mb_kl = module.categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
+                if dpo:
+                    kl = module.categorical_kl(mb_old_logprobs, new_logprobs)
+                    pg_loss, _mb_kl = module.dpo_policy_loss(ratio, mb_advantages, kl, *betas)
+                else:
+                    pg_loss = module.ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
+                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
+                loss = (pg_loss - args.ent_coef * entropy.mean(0)).sum() + v_loss.sum()
+                module.check_finite("loss", loss, 0, 0)
+                actor_optimizer.zero_grad()
+                critic_optimizer.zero_grad()
+                loss.backward()
+                module.check_finite("actor", module.clip_grad_norm_per_agent(actor_params, args.max_grad_norm), 0, 0)
+                module.check_finite("critic", module.clip_grad_norm_per_agent(critic_params, args.max_grad_norm), 0, 0)
+                actor_optimizer.step()
+                critic_optimizer.step()
+        if dpo:
+            with torch.no_grad():
+                iteration_kl = module.categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
+            module.check_finite("KL", iteration_kl, 0, 0)
+            for i in range(num_agents):  # the scripts read every agent's KL and betas for logging
+                _ = iteration_kl[i].item(), betas[0][i].item(), betas[1][i].item()
+            betas[:] = module.adapt_betas(*betas, iteration_kl, args.d_target, args.delta, args.omega)
+
+    return update
+
+
+def update_seconds_interleaved(repeats: int) -> dict[str, list[float]]:
+    """Seconds per update of each script, the two alternating `repeats` times in this process on one thread."""
+    torch.set_num_threads(1)
+    updates = {script: _update(script) for script in SCRIPTS}
+    seconds: dict[str, list[float]] = {script: [] for script in SCRIPTS}
+    for repeat in range(repeats + 1):
+        for script in SCRIPTS if repeat % 2 == 0 else SCRIPTS[::-1]:
+            start = time.perf_counter()
+            updates[script]()
+            if repeat > 0:  # the first pass warms up
+                seconds[script].append(time.perf_counter() - start)
+    return seconds
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--total-timesteps", type=int, default=24_000, help="budget of each run")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds; the median is reported")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of both measurements; medians are reported")
     parser.add_argument("--env-id", default="simple_spread", help="the MPE task")
+    parser.add_argument("--update-repeats", type=int, default=20, help="interleaved in-process updates of each")
+    parser.add_argument("--also", help="arguments of a non-default dpo_mpe.py configuration also timed alone")
     args = parser.parse_args()
-    if args.total_timesteps < 1 or args.rounds < 1:
-        parser.error(f"need --total-timesteps >= 1 and --rounds >= 1; got {args.total_timesteps}, {args.rounds}")
+    if args.total_timesteps < 1 or args.rounds < 1 or args.update_repeats < 1:
+        parser.error(
+            f"need --total-timesteps, --rounds and --update-repeats >= 1; "
+            f"got {args.total_timesteps}, {args.rounds}, {args.update_repeats}"
+        )
 
-    results: dict[str, list[dict[str, float]]] = {script: [] for script in SCRIPTS}
-    loads = []
+    alone: dict[str, list[dict[str, float]]] = {script: [] for script in SCRIPTS}
+    ratios, loads, also = [], [], []
     for round_index in range(args.rounds):
-        order = SCRIPTS if round_index % 2 == 0 else SCRIPTS[::-1]
-        for script in order:
-            results[script].append(run_once(script, args.total_timesteps, args.env_id, seed=round_index + 1))
+        seed = round_index + 1
+        for script in SCRIPTS if round_index % 2 == 0 else SCRIPTS[::-1]:
+            alone[script].append(run((script,), args.total_timesteps, args.env_id, seed)[script])
             loads.append(os.getloadavg()[0])
-            print(f"round {round_index + 1} {script}: {results[script][-1]}", flush=True)
+        if args.also:
+            also.append(run(("dpo_mpe",), args.total_timesteps, args.env_id, seed, shlex.split(args.also))["dpo_mpe"])
+        together = run(SCRIPTS, args.total_timesteps, args.env_id, seed)
+        loads.append(os.getloadavg()[0])
+        ratios.append(together["dpo_mpe"]["update"] / together["ippo_mpe"]["update"])
+        summary = [f"{s} alone {alone[s][-1]['sps']:,.0f} steps/s" for s in SCRIPTS]
+        summary += [f"{s} together {together[s]['update']:.3f} s/update" for s in SCRIPTS]
+        print(f"round {round_index + 1}: {'; '.join(summary)}", flush=True)
 
     def median(script: str, key: str) -> float:
-        return float(np.median([r[key] for r in results[script]]))
+        return float(np.median([r[key] for r in alone[script]]))
 
-    ratios = [d["update"] / i["update"] for d, i in zip(results["dpo_mpe"], results["ippo_mpe"], strict=True)]
     print(
         f"\n{args.env_id}, default configuration, {args.total_timesteps:,} steps per run, median of {args.rounds} "
         f"rounds; {os.cpu_count()} CPUs, load average during the runs {min(loads):.1f} to {max(loads):.1f}"
     )
-    print(f"{'script':<14}{'joint steps/s':>15}{'update s/iter':>15}{'rollout s/iter':>16}")
+    print(f"{'script (alone)':<16}{'joint steps/s':>15}{'update s/iter':>15}{'rollout s/iter':>16}")
     for script in SCRIPTS:
         print(
-            f"{script:<14}{median(script, 'sps'):>15,.0f}{median(script, 'update'):>15.3f}"
+            f"{script:<16}{median(script, 'sps'):>15,.0f}{median(script, 'update'):>15.3f}"
             f"{median(script, 'rollout'):>16.3f}"
         )
+    if args.also:
+        print(
+            f"{'dpo_mpe, --also':<16}{np.median([r['sps'] for r in also]):>15,.0f}"
+            f"{np.median([r['update'] for r in also]):>15.3f}{np.median([r['rollout'] for r in also]):>16.3f}"
+            f"  ({args.also})"
+        )
     print(
-        f"DPO / IPPO update time per iteration: {np.median(ratios):.3f} (median of rounds; each round: "
-        f"{', '.join(f'{r:.3f}' for r in ratios)})"
+        f"DPO / IPPO update time per iteration, run side by side: {np.median(ratios):.3f} "
+        f"(median of rounds; each round: {', '.join(f'{r:.3f}' for r in ratios)})"
+    )
+
+    seconds = update_seconds_interleaved(args.update_repeats)
+    paired = [d / i for d, i in zip(seconds["dpo_mpe"], seconds["ippo_mpe"], strict=True)]
+    print(
+        f"update alone, in process, interleaved {args.update_repeats} times: "
+        f"DPO {np.median(seconds['dpo_mpe']):.3f} s, IPPO {np.median(seconds['ippo_mpe']):.3f} s per update "
+        f"(median); DPO / IPPO {np.median(paired):.3f} (median of pairs, quartiles "
+        f"{np.quantile(paired, 0.25):.3f} to {np.quantile(paired, 0.75):.3f}); load average {os.getloadavg()[0]:.1f}"
     )
 
 
