@@ -21,6 +21,7 @@ import argparse
 import csv
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -115,6 +116,7 @@ def execute(run: Run) -> tuple[Run, int | None, float]:
     """Run one script in its folder; returns (run, exit code or None when another process took it, seconds)."""
     if (run.folder / "scalars.csv").exists() or not claim(run):
         return run, None, 0.0
+    shutil.rmtree(run.folder / "runs", ignore_errors=True)  # a killed earlier attempt's logs must not mix in
     start = time.time()
     with open(run.folder / "stdout.log", "w") as log:
         log.write(shlex.join(run.command) + "\n")
