@@ -1,24 +1,12 @@
 """The scripts' mathematics: DPO loss and beta rule by hand, KL, per-agent clipping, batched-network equivalence."""
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
-
-
-def load_script(name: str):
-    """Import a script from algos/ as a module (its training loop sits under `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(name, ALGOS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
+from scripts_support import load_script
 
 dpo = load_script("dpo_stochastic_game")
 ippo = load_script("ippo_stochastic_game")

@@ -3,24 +3,17 @@ repository, video capture, determinism, argument checks and a short learning run
 
 from __future__ import annotations
 
-import importlib.util
-import os
 import re
-import shutil
-import subprocess
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
 import torch
 from PIL import Image
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from scripts_support import load_script, run_script, scalars
 
 from cleandpo.envs import mpe
 
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_mpe", "ippo_mpe")
 # 2 iterations of 2 copies x 10 steps; 5-step episodes so that episodes end inside every rollout
 TINY_RUN = ["--num-envs", "2", "--num-steps", "10", "--total-timesteps", "40", "--update-epochs", "2"]
@@ -38,32 +31,6 @@ COMMON_TAGS = {
 }
 PER_AGENT_DPO_TAGS = {f"dpo/{name}/agent_{i}" for name in ("kl", "beta1", "beta2") for i in range(5)}
 EXPECTED_TAGS = {"dpo_mpe": COMMON_TAGS | PER_AGENT_DPO_TAGS, "ippo_mpe": COMMON_TAGS | {"losses/clipfrac"}}
-
-
-def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.CompletedProcess:
-    """Run a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
-    path = ALGOS / f"{script}.py"
-    if copy_out:
-        path = Path(shutil.copy(path, cwd / path.name))
-    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
-    return subprocess.run(
-        [sys.executable, str(path), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=300
-    )
-
-
-def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
-    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
-
-
-def load_script(script: str) -> ModuleType:
-    """The script as a module (its training loop sits under `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")

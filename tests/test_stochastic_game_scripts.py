@@ -3,19 +3,16 @@
 import importlib.util
 import os
 import re
-import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from scripts_support import ALGOS, run_script, scalars
 
 from cleandpo.envs.stochastic_game import StochasticGame
 
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
 TINY_GAME = ["--num-states", "5", "--num-agents", "2", "--num-actions", "3"]
 TINY_RUN = {
     "dpo_stochastic_game": ["--num-envs", "4", "--num-steps", "5", "--total-timesteps", "60", "--update-epochs", "2"],
@@ -62,25 +59,6 @@ EXPECTED_TAGS = {
     | {"losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac"},
     "iql_stochastic_game": COMMON_TAGS | {"losses/td_loss", "losses/q_values", "charts/epsilon"},
 }
-
-
-def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False, env: dict | None = None):
-    """Run a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
-    path = ALGOS / f"{script}.py"
-    if copy_out:
-        path = Path(shutil.copy(path, cwd / path.name))
-    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true", **(env or {})}
-    return subprocess.run(
-        [sys.executable, str(path), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=300
-    )
-
-
-def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    """Every scalar of the one run under `run_dir`/runs, across its event files (a resumed run writes several)."""
-    (log_dir,) = (run_dir / "runs").iterdir()
-    accumulator = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
 
 
 @pytest.mark.parametrize("script", sorted(TINY_RUN))
