@@ -5,23 +5,20 @@ log-probability and entropy against torch.distributions, the observation normali
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
 import torch
 import torch.nn as nn
 from PIL import Image
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from scripts_support import ALGOS, load_script, scalars
 
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_mamujoco", "ippo_mamujoco")
 TASKS = {"HalfCheetah": ["--env-id", "HalfCheetah", "--agent-conf", "3x2"], "Hopper": ["--env-id", "Hopper"]}
 # 2 iterations of 2 copies x 16 steps; 10-step episodes so that time limits (and bootstraps) fall inside rollouts
@@ -62,21 +59,6 @@ def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
 
 def run_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.CompletedProcess:
     return finish(start_script(script, args, cwd, copy_out))
-
-
-def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
-    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
-
-
-def load_script(script: str) -> ModuleType:
-    """The script as a module (its training loop sits under `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
