@@ -20,9 +20,8 @@ from types import ModuleType
 import numpy as np
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from scripts_support import ALGOS, load_script, scalars
 
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_smac", "ippo_smac")
 needs_jaxmarl = pytest.mark.skipif(
     importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL (SMAX) is not installed"
@@ -81,21 +80,6 @@ def start_script(script: str, args: list[str], cwd: Path, jax_cache: Path, copy_
 def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
     stdout, stderr = process.communicate(timeout=300)
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
-
-
-def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
-    (event_file,) = run_dir.glob("runs/*/events.out.tfevents.*")
-    accumulator = EventAccumulator(str(event_file), size_guidance={"scalars": 0})
-    accumulator.Reload()
-    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
-
-
-def load_script(script: str) -> ModuleType:
-    """The script as a module (its training loop sits under `if __name__ == "__main__"`)."""
-    spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
