@@ -329,6 +329,29 @@ def adapt_betas(
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
+def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
+    """The saved agents as `act(obs, infos, greedy) -> actions` (the mean action when greedy), for cleandpo.evaluate."""
+    args = Args(**checkpoint["args"])
+    obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in envs.agents]
+    action_sizes = [envs.single_action_spaces[a].shape[0] for a in envs.agents]
+    agents = Agents(obs_sizes, action_sizes, args.hidden_size).to(device)
+    agents.load_state_dict(checkpoint["agents"])
+    obs_rms = RunningMeanStd((len(envs.agents), max(obs_sizes)), device)
+    obs_rms.mean, obs_rms.var = checkpoint["obs_rms"]["mean"].to(device), checkpoint["obs_rms"]["var"].to(device)
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        padded = np.zeros((envs.num_envs, len(envs.agents), max(obs_sizes)), dtype=np.float32)
+        for i, a in enumerate(envs.agents):
+            padded[:, i, : obs_sizes[i]] = obs[a]
+        with torch.no_grad():
+            mean, logstd = agents.get_mean_logstd(obs_rms.normalize(torch.as_tensor(padded, device=device)))
+            action = mean if greedy else mean + logstd.exp() * torch.randn_like(mean)
+        action = action.cpu().numpy()
+        return {a: action[:, i, : action_sizes[i]].astype(np.float32) for i, a in enumerate(envs.agents)}
+
+    return act
+
+
 def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
     """Stop at the first NaN or inf instead of training on garbage."""
     if not torch.isfinite(value).all():
@@ -613,6 +636,8 @@ if __name__ == "__main__":
     if args.save_model:
         model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
         checkpoint = {
+            "script": os.path.basename(__file__),
+            "script_path": os.path.abspath(__file__),
             "agents": agents.state_dict(),
             "obs_rms": obs_rms.state_dict(),  # the policy acts on observations normalised by these statistics
             "return_rms": return_rms.state_dict(),

@@ -69,3 +69,32 @@ def test_mpe_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
     assert figures["episodes"] == 6 and 0.0 <= figures["success_rate"] <= 1.0
     assert (tmp_path / "episode.gif").read_bytes()[:3] == b"GIF"
     assert torch.load(checkpoint, weights_only=False)["global_step"] == 120
+
+
+def test_mamujoco_checkpoint_evaluates_greedy_stochastic_and_on_video(tmp_path):
+    from cleandpo import evaluate
+
+    args = [
+        "--env-id",
+        "Hopper",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "16",
+        "--total-timesteps",
+        "64",
+        "--update-epochs",
+        "2",
+        "--episode-length",
+        "20",
+        "--save-model",
+    ]
+    result = run("dpo_mamujoco", args, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    greedy = evaluate.evaluate(str(checkpoint), episodes=4)
+    stochastic = evaluate.evaluate(str(checkpoint), episodes=4, greedy=False, video=str(tmp_path / "hopper.gif"))
+    assert greedy["episodes"] == stochastic["episodes"] == 4
+    low, high = greedy["return_ci95"]
+    assert low <= greedy["mean_return"] <= high
+    assert (tmp_path / "hopper.gif").read_bytes()[:3] == b"GIF"
