@@ -284,6 +284,29 @@ class LoopedParallelEnv(BatchedEnv):
             a: np.stack([np.asarray(obs[a], dtype=np.float32) for obs in self._last_obs]) for a in self.possible_agents
         }
 
+    def get_state(self) -> dict[str, Any]:
+        """Every copy's own `get_state()` plus the reset-seed stream; raises where a copy's env cannot save itself."""
+        unable = sorted({type(env).__name__ for env in self.envs if not callable(getattr(env, "get_state", None))})
+        if unable:
+            raise NotImplementedError(f"{', '.join(unable)} has no get_state(): its simulation state cannot be saved")
+        return {
+            "copies": [env.get_state() for env in self.envs],
+            "last_obs": [{a: np.array(o) for a, o in obs.items()} for obs in self._last_obs],
+            "seed_rng": self._seed_rng.bit_generator.state,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        if len(state["copies"]) != self.num_envs:
+            raise ValueError(f"saved state holds {len(state['copies'])} copies, this env has {self.num_envs}")
+        unable = sorted({type(env).__name__ for env in self.envs if not callable(getattr(env, "set_state", None))})
+        if unable:
+            raise NotImplementedError(f"{', '.join(unable)} has no set_state(): a saved state cannot be restored")
+        for env, copy_state in zip(self.envs, state["copies"], strict=True):
+            env.set_state(copy_state)
+        self._last_obs = [{a: np.array(o) for a, o in obs.items()} for obs in state["last_obs"]]
+        self._seed_rng = np.random.default_rng()
+        self._seed_rng.bit_generator.state = state["seed_rng"]
+
     def render(self):
         return self.envs[0].render()
 

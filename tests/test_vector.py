@@ -148,3 +148,51 @@ def test_check_actions_names_agent_value_and_expectation(actions, message):
     spaces = {"walker": CountdownEnv().action_space("walker"), "pointer": CountdownEnv().action_space("pointer")}
     with pytest.raises(ValueError, match=message):
         check_actions(actions, spaces, num_envs=2)
+
+
+class SavableCountdownEnv(CountdownEnv):
+    """CountdownEnv with the `get_state`/`set_state` pair a ParallelEnv offers to be checkpointed when looped."""
+
+    def get_state(self):
+        return {"agents": list(self.agents), "counter": self.counter, "t": self.t}
+
+    def set_state(self, state):
+        self.agents, self.counter, self.t = list(state["agents"]), state["counter"], state["t"]
+
+
+def test_looped_runner_state_round_trip_continues_exactly():
+    def make():
+        return VectorEnv(LoopedParallelEnv([lambda: SavableCountdownEnv(length=4), lambda: SavableCountdownEnv(3)]))
+
+    actions = {"walker": np.full((2, 2), 0.5, np.float32), "pointer": np.array([1, 2])}
+    original = make()
+    original.reset(seed=3)
+    for _ in range(2):
+        original.step(actions)
+    saved = original.get_state()
+    expected = [original.step(actions) for _ in range(5)]  # crosses both copies' auto-resets
+
+    restored = make()
+    restored.reset(seed=99)  # a different history: everything must come from the saved state
+    restored.set_state(saved)
+    for (obs, rew, term, trunc, info), (obs2, rew2, term2, trunc2, info2) in zip(
+        expected, (restored.step(actions) for _ in range(5)), strict=True
+    ):
+        for agent in obs:
+            np.testing.assert_array_equal(obs[agent], obs2[agent])
+            np.testing.assert_array_equal(rew[agent], rew2[agent])
+            np.testing.assert_array_equal(term[agent], term2[agent])
+            np.testing.assert_array_equal(trunc[agent], trunc2[agent])
+        np.testing.assert_array_equal(info["episode_return"], info2["episode_return"])
+        np.testing.assert_array_equal(info["episode_length"], info2["episode_length"])
+
+
+def test_looped_runner_state_names_what_cannot_be_saved():
+    envs = VectorEnv(LoopedParallelEnv([lambda: CountdownEnv()]))
+    envs.reset(seed=0)
+    with pytest.raises(NotImplementedError, match="CountdownEnv has no get_state"):
+        envs.get_state()
+    savable = VectorEnv(LoopedParallelEnv([lambda: SavableCountdownEnv(), lambda: SavableCountdownEnv()]))
+    savable.reset(seed=0)
+    with pytest.raises(ValueError, match="holds 2 copies, this env has 1"):
+        VectorEnv(LoopedParallelEnv([lambda: SavableCountdownEnv()])).set_state(savable.get_state())
