@@ -256,12 +256,17 @@ def adapt_betas(
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
-def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage."""
-    if not torch.isfinite(value).all():
-        raise FloatingPointError(
-            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
-        )
+def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
+            )
 
 
 def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
@@ -305,6 +310,12 @@ def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
     if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
         found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    for key in ("agents", "beta1", "beta2"):  # a diverged run's weights or betas would only train on garbage
+        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
+        for tensor_name, tensor in saved_tensors:
+            if not torch.isfinite(tensor).all():
+                where = f"{key}.{tensor_name}" if tensor_name else key
+                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
     saved = Args(**checkpoint["args"])
     defaults = Args()
     for name, value in vars(args).items():
@@ -441,6 +452,8 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(
                 {a: action_np[:, i] for i, a in enumerate(agent_ids)}
             )
+            check_finite("observation", next_obs_np, iteration, global_step)
+            check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
             if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
@@ -553,6 +566,8 @@ if __name__ == "__main__":
             writer.add_scalar(f"dpo/beta1/agent_{i}", beta1[i].item(), global_step)
             writer.add_scalar(f"dpo/beta2/agent_{i}", beta2[i].item(), global_step)
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args.d_target, args.delta, args.omega)
+        check_finite("beta1", beta1, iteration, global_step)
+        check_finite("beta2", beta2, iteration, global_step)
         if not args.sqrt_penalty:
             beta1 = torch.zeros_like(beta1)
         update_seconds = time.time() - update_start

@@ -299,12 +299,17 @@ def adapt_betas(
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
-def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage."""
-    if not torch.isfinite(value).all():
-        raise FloatingPointError(
-            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
-        )
+def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
+            )
 
 
 if __name__ == "__main__":
@@ -429,6 +434,8 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(
                 {a: action_np[:, i] for i, a in enumerate(agent_ids)}
             )
+            check_finite("observation", next_obs_np, iteration, global_step)
+            check_finite("reward", reward, iteration, global_step)
             env_seconds += time.time() - env_start
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
@@ -549,6 +556,8 @@ if __name__ == "__main__":
             writer.add_scalar(f"dpo/beta1/agent_{i}", beta1[i].item(), global_step)
             writer.add_scalar(f"dpo/beta2/agent_{i}", beta2[i].item(), global_step)
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, active, args.d_target, args.delta, args.omega)
+        check_finite("beta1", beta1, iteration, global_step)
+        check_finite("beta2", beta2, iteration, global_step)
         if not args.sqrt_penalty:
             beta1 = torch.zeros_like(beta1)
         update_seconds = time.time() - update_start

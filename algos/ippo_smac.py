@@ -259,12 +259,17 @@ def ppo_policy_loss(
     return masked_mean(torch.max(pg_loss1, pg_loss2), alive)
 
 
-def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage."""
-    if not torch.isfinite(value).all():
-        raise FloatingPointError(
-            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
-        )
+def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
+            )
 
 
 if __name__ == "__main__":
@@ -387,6 +392,8 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(
                 {a: action_np[:, i] for i, a in enumerate(agent_ids)}
             )
+            check_finite("observation", next_obs_np, iteration, global_step)
+            check_finite("reward", reward, iteration, global_step)
             env_seconds += time.time() - env_start
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)

@@ -212,12 +212,17 @@ def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch
         return agents.get_logprobs(one_hot).exp().permute(1, 0, 2).double().cpu().numpy()
 
 
-def check_finite(name: str, value: torch.Tensor, iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage."""
-    if not torch.isfinite(value).all():
-        raise FloatingPointError(
-            f"{name} became non-finite ({value}) at iteration {iteration}, global_step {global_step}"
-        )
+def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
+            )
 
 
 def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
@@ -254,6 +259,12 @@ def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
     if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
         found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    for key in ("agents",):  # a diverged run's weights or betas would only train on garbage
+        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
+        for tensor_name, tensor in saved_tensors:
+            if not torch.isfinite(tensor).all():
+                where = f"{key}.{tensor_name}" if tensor_name else key
+                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
     saved = Args(**checkpoint["args"])
     defaults = Args()
     for name, value in vars(args).items():
@@ -384,6 +395,8 @@ if __name__ == "__main__":
             next_obs_np, reward, terminations, truncations, infos = envs.step(
                 {a: action_np[:, i] for i, a in enumerate(agent_ids)}
             )
+            check_finite("observation", next_obs_np, iteration, global_step)
+            check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
             if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it

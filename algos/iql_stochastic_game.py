@@ -201,10 +201,17 @@ def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
     return act
 
 
-def check_finite(name: str, value: torch.Tensor, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage."""
-    if not torch.isfinite(value).all():
-        raise FloatingPointError(f"{name} became non-finite ({value}) at global_step {global_step}")
+def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], global_step: int) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) at global_step {global_step}"
+            )
 
 
 if __name__ == "__main__":
@@ -289,6 +296,8 @@ if __name__ == "__main__":
         next_obs_np, rewards, terminations, truncations, infos = envs.step(
             {a: actions[:, i] for i, a in enumerate(agent_ids)}
         )
+        check_finite("observation", next_obs_np, global_step)
+        check_finite("reward", rewards, global_step)
         episode_returns += infos["episode_return"][infos["done"]].tolist()
 
         # TRY NOT TO MODIFY: save data to replay buffer; the final observation, not the reset one, where a copy ended
