@@ -14,11 +14,15 @@ The contract (both backends; docs/envs/smac.md has the full text):
 - agents ``agent_0 .. agent_{n-1}`` (the allied units); observations float32 ``(obs_dim,)`` per agent;
 - per-agent info ``action_mask`` (bool, ``(n_actions,)``) and ``alive`` describing the returned observation;
 - per-env info ``battle_won``: the episode ended with every enemy dead and an ally alive;
+- per-agent info ``final_alive`` (steps only): who was alive after the step, which VectorEnv keeps for a finished
+  copy when it replaces ``alive`` with the next episode's;
 - ``state()``: the global state ``(num_envs, state_dim)``; the reward is the shared team reward;
 - a dead agent stays in the episode until it ends; its mask allows exactly one action (`dead_action`: SMAX's stop,
   SC2's no-op), so policy ratios and KL stay defined; `alive` lets learners leave dead agents out of their losses;
 - actions the mask forbids raise a ValueError (SMAC itself asserts on them) unless ``check_action_mask=False``;
-- the time limit is a truncation; a battle decided (either side wiped out) is a termination.
+- the time limit is a truncation; a battle decided (either side wiped out) is a termination;
+- ``get_state()`` / ``set_state()`` save and restore every copy mid-episode on smax (numpy arrays, picklable);
+  sc2 raises NotImplementedError (StarCraft II cannot save a running game).
 """
 
 from __future__ import annotations
@@ -226,12 +230,16 @@ class SMACEnvBase(BatchedEnv):
         self._running &= ~(terminated | truncated)
         reward = reward.astype(np.float32)
         agents = self.possible_agents
+        infos = self._infos(won)
+        # `alive` of a finished copy is replaced by its next episode's once VectorEnv resets it; this key is not
+        # (resets do not report it), so learners can still tell who survived to the time limit
+        infos["final_alive"] = {a: self._alive[:, i].copy() for i, a in enumerate(agents)}
         return (
             self._agent_obs(),
             {a: reward for a in agents},  # the shared team reward
             {a: terminated.copy() for a in agents},
             {a: truncated.copy() for a in agents},
-            self._infos(won),
+            infos,
         )
 
 
@@ -453,6 +461,64 @@ class SMAXEnv(SMACEnvBase):
         self._obs[:], self._state[:], self._mask[:], self._alive[:] = obs, state, mask, alive
         return self._step_result(np.asarray(reward), np.asarray(terminated), np.asarray(truncated), np.asarray(won))
 
+    def get_state(self) -> dict[str, Any]:
+        """Every copy's SMAX state, PRNG key and last observation, as numpy arrays (picklable without jax).
+
+        With it a checkpoint resumes mid-episode: the step counters live in the SMAX state, the random streams in
+        the keys. `set_state` restores it into an env built with the same map, `num_envs` and episode limit.
+        """
+        leaves = self._jax.tree_util.tree_flatten_with_path(self._states)[0]
+        return {
+            "backend": self.backend,
+            "map_name": self.map_name,
+            "num_envs": self.num_envs,
+            "episode_limit": self.episode_limit,
+            "smax_state": {self._jax.tree_util.keystr(path): np.array(leaf) for path, leaf in leaves},
+            "keys": np.array(self._keys),
+            "obs": self._obs.copy(),
+            "global_state": self._state.copy(),
+            "action_mask": self._mask.copy(),
+            "alive": self._alive.copy(),
+            "running": self._running.copy(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what `get_state` returned; a state of another map, batch size or episode limit is refused."""
+        for name in ("backend", "map_name", "num_envs", "episode_limit"):
+            if state.get(name) != getattr(self, name):
+                raise ValueError(
+                    f"the saved SMAX state has {name}={state.get(name)!r}, this env {name}={getattr(self, name)!r}"
+                )
+        leaves, treedef = self._jax.tree_util.tree_flatten_with_path(self._states)
+        saved = state["smax_state"]
+        names = [self._jax.tree_util.keystr(path) for path, _ in leaves]
+        if sorted(saved) != sorted(names):
+            raise ValueError(f"the saved SMAX state has fields {sorted(saved)}; this SMAX version has {sorted(names)}")
+        restored = []
+        for name, (_, leaf) in zip(names, leaves, strict=True):
+            value = np.asarray(saved[name])
+            if value.shape != leaf.shape or value.dtype != leaf.dtype:
+                raise ValueError(
+                    f"the saved SMAX state field {name} is {value.dtype}{list(value.shape)}, "
+                    f"this env's is {leaf.dtype}{list(leaf.shape)}"
+                )
+            restored.append(self._jnp.asarray(value))
+        keys = np.asarray(state["keys"])
+        if keys.shape != self._keys.shape or keys.dtype != self._keys.dtype:
+            raise ValueError(
+                f"the saved PRNG keys are {keys.dtype}{list(keys.shape)}, expected {self._keys.dtype}"
+                f"{list(self._keys.shape)}"
+            )
+        arrays = {"obs": self._obs, "global_state": self._state, "action_mask": self._mask, "alive": self._alive}
+        arrays["running"] = self._running
+        for name, current in arrays.items():
+            if np.shape(state[name]) != current.shape:
+                raise ValueError(f"the saved {name} has shape {np.shape(state[name])}, expected {current.shape}")
+        self._states = self._jax.tree_util.tree_unflatten(treedef, restored)
+        self._keys = self._jnp.asarray(keys)
+        for name, current in arrays.items():
+            current[...] = state[name]
+
 
 # --- backend "sc2": oxwhirl/smac's StarCraft2Env, one game per copy -------------------------------------------------
 
@@ -576,6 +642,17 @@ class SC2Env(SMACEnvBase):
             self._observe(i)
         return self._step_result(reward, terminated, truncated, won)
 
+    def get_state(self) -> dict[str, Any]:
+        """Not possible: StarCraft II offers no way to save and restore a running game."""
+        raise NotImplementedError(
+            "the sc2 backend cannot save its state: StarCraft II cannot save a running game (a checkpoint of a sc2 "
+            "run keeps the agents; a resumed run starts new episodes)"
+        )
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Not possible: see `get_state`."""
+        raise NotImplementedError("the sc2 backend cannot restore a state: StarCraft II cannot load a running game")
+
     def close(self) -> None:
         for env in self._envs:
             env.close()
@@ -614,6 +691,28 @@ def choose_backend(backend: str, map_name: str) -> str:
         file=sys.stderr,
     )
     return "smax"
+
+
+def check_map(map_name: str, backend: str = "auto") -> str:
+    """Refuse, before any environment is built, a map that `backend` cannot run here; returns the backend that will.
+
+    ``"auto"`` is resolved as `choose_backend` does. Raises a ValueError naming the map and the valid maps (SMAX: its
+    registry, no MMM maps; sc2: SMAC's registry where readable) or, for sc2, what is missing from the install.
+    Training scripts call it from their argument checks so that a typo fails in a second, not after a JIT compile.
+    """
+    if not isinstance(map_name, str):
+        raise ValueError(f"map_name must be a string, got {map_name!r}")
+    chosen = choose_backend(backend, map_name)
+    if chosen == "smax":
+        _check_smax_map(map_name)
+        return chosen
+    registry = SC2Env._map_registry() if _smac_problem() is None else None
+    if registry is not None and map_name not in registry:
+        raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
+    problems = sc2_problems(map_name)
+    if problems:
+        raise ValueError(_sc2_help(problems))
+    return chosen
 
 
 def batched_env(

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import importlib.util
 import inspect
+import pickle
 import sys
 import textwrap
+from typing import Any
 
 import numpy as np
 import pytest
@@ -309,6 +311,112 @@ def test_batched_copy_zero_replays_the_single_view(view_2s3z, batch_2s3z):
                 infos_batch["action_mask"][agent][mask] = reset_infos["action_mask"][agent][mask]
 
 
+def _trace(venv: VectorEnv, infos: dict, rng: np.random.Generator, steps: int) -> tuple[list, int]:
+    """Everything a learner sees over `steps` random legal joint steps, as flat arrays; and how many episodes ended."""
+    trace, episodes = [], 0
+    for _ in range(steps):
+        step = venv.step(random_legal(infos["action_mask"], rng))
+        infos = step[4]
+        episodes += int(infos["done"].sum())
+        for part in step[:4]:
+            trace += [part[a] for a in venv.agents]
+        for key in sorted(infos):
+            value = infos[key]
+            trace += [value[a] for a in venv.agents] if isinstance(value, dict) else [value]
+    return trace, episodes
+
+
+def _plain(value: Any) -> bool:
+    """True when `value` holds nothing but numpy arrays and Python builtins (no jax objects)."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v) for k, v in value.items())
+    return isinstance(value, (np.ndarray, str, int, float, bool, type(None)))
+
+
+@needs_jaxmarl
+def test_smax_state_round_trip_continues_mid_episode_and_across_resets(batch_2s3z):
+    # 3 copies like batch_2s3z, so the compiled functions are shared; a 7-step limit puts episode ends in the replay
+    def make() -> VectorEnv:
+        return VectorEnv(smac.batched_env("2s3z", num_envs=3, backend="smax", seed=0, episode_limit=7))
+
+    first = make()
+    _, infos = first.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        *_, infos = first.step(random_legal(infos["action_mask"], rng))
+    saved = pickle.loads(pickle.dumps(first.get_state()))
+    assert _plain(saved), "the state must pickle and load without jax"
+    assert saved["env"]["smax_state"][".state.step"].tolist() == [4, 4, 4]
+    saved_infos, saved_rng = infos, rng.bit_generator.state
+    expected, episodes = _trace(first, infos, rng, 12)
+    assert episodes >= 3, "the replay crosses episode ends"
+
+    second = make()  # another seed and another step count: nothing in common with `first` but its configuration
+    _, other_infos = second.reset(seed=99)
+    other_obs, *_ = second.step(random_legal(other_infos["action_mask"], np.random.default_rng(1)))
+    assert not np.array_equal(other_obs["agent_0"], saved["env"]["obs"][:, 0]), "the check can fail"
+    second.set_state(saved)
+    rng = np.random.default_rng()
+    rng.bit_generator.state = saved_rng
+    got, _ = _trace(second, saved_infos, rng, 12)
+    assert len(got) == len(expected)
+    for a, b in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@needs_jaxmarl
+def test_smax_set_state_refuses_another_configuration(view_2s3z, batch_2s3z):
+    batch_2s3z.reset(seed=0)
+    state = batch_2s3z.get_state()
+    with pytest.raises(ValueError, match=r"saved SMAX state has num_envs=3, this env num_envs=1"):
+        view_2s3z.batched.set_state(state)
+    with pytest.raises(ValueError, match=r"saved SMAX state has episode_limit=5, this env episode_limit=100"):
+        batch_2s3z.set_state({**state, "episode_limit": 5})
+    broken = {**state, "smax_state": {**state["smax_state"], ".state.step": np.zeros(3, np.float32)}}
+    with pytest.raises(ValueError, match=r"field .state.step is float32\[3\], this env's is int32\[3\]"):
+        batch_2s3z.set_state(broken)
+    missing = {**state, "smax_state": {k: v for k, v in state["smax_state"].items() if k != ".state.done"}}
+    with pytest.raises(ValueError, match=r"saved SMAX state has fields"):
+        batch_2s3z.set_state(missing)
+
+
+@needs_jaxmarl
+def test_final_alive_survives_the_auto_reset(batch_2s3z):
+    venv = VectorEnv(smac.batched_env("2s3z", num_envs=3, backend="smax", seed=0, episode_limit=30))
+    _, infos = venv.reset(seed=2)
+    rng = np.random.default_rng(4)
+    seen_dead_at_end = False
+    for _ in range(90):
+        before = {a: infos["alive"][a].copy() for a in venv.agents}
+        *_, infos = venv.step(random_legal(infos["action_mask"], rng))
+        done = infos["done"]
+        for agent in venv.agents:
+            final = infos["final_alive"][agent]
+            np.testing.assert_array_equal(final[~done], infos["alive"][agent][~done])
+            assert not (final & ~before[agent]).any(), "nobody comes back to life within an episode"
+            # the contract gives a dead agent an all-zero observation: what final_alive must agree with
+            np.testing.assert_array_equal(final, (infos["final_obs"][agent] != 0).any(-1))
+            seen_dead_at_end |= bool((done & ~final).any())
+    assert seen_dead_at_end, "some episode ended with a dead agent, where alive and final_alive differ"
+
+
+def test_check_map_names_the_map_and_the_valid_choices(monkeypatch, tmp_path):
+    monkeypatch.setenv("SC2PATH", str(tmp_path))  # an empty folder: no StarCraft II there
+    with pytest.raises(ValueError, match=r"sc2 backend .* cannot run here:\n  - StarCraft II was not found"):
+        smac.check_map("3s5z", "sc2")
+    with pytest.raises(ValueError, match=r"unknown backend 'starcraft'; valid: \['auto', 'smax', 'sc2'\]"):
+        smac.check_map("3s5z", "starcraft")
+    with pytest.raises(ValueError, match="map_name must be a string, got 3"):
+        smac.check_map(3, "smax")
+    if importlib.util.find_spec("jaxmarl") is None:
+        return
+    with pytest.raises(ValueError, match=r"not available on backend 'smax': SMAX has no medivacs.*'2s3z'"):
+        smac.check_map("MMM2", "smax")
+    with pytest.raises(ValueError, match=r"SMAX has no map '2s3zz'; valid SMAX maps: \[.*'3s5z'"):
+        smac.check_map("2s3zz", "auto")  # auto resolves to smax here
+    assert smac.check_map("8m", "smax") == "smax" and smac.check_map("8m", "auto") == "smax"
+
+
 @needs_jaxmarl
 def test_auto_picks_smax_without_starcraft_and_says_so(view_2s3z, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("SC2PATH", str(tmp_path))
@@ -514,6 +622,11 @@ def test_sc2_contract_against_scripted_game(fake_sc2, capsys):
     np.testing.assert_array_equal(truncs["agent_0"], [False, True])
     assert not terms["agent_0"].any() and not infos["battle_won"].any()
     np.testing.assert_array_equal(env.state()[1], [1, 0, 3])
+    with pytest.raises(NotImplementedError, match="StarCraft II cannot save a running game"):
+        env.get_state()
+    with pytest.raises(NotImplementedError, match="StarCraft II cannot load a running game"):
+        env.set_state({})
+    np.testing.assert_array_equal(infos["final_alive"]["agent_1"], infos["alive"]["agent_1"])
     seeds_before = [game.seed_value for game in fake_sc2.INSTANCES[:2]]
     env.reset(seed=5)
     assert [game.seed_value for game in fake_sc2.INSTANCES[-2:]] == seeds_before, "copy seeds derive from the seed"
