@@ -114,6 +114,16 @@ def _worker_main(conn: Connection, payload: bytes) -> None:
                     "action_spaces": {a: first.action_space(a) for a in agents},
                     "metadata": dict(first.metadata),
                     "render_mode": getattr(first, "render_mode", None),
+                    # checked once here, so that asking an env that cannot save does not end the worker
+                    "unsaveable": sorted(
+                        {
+                            type(env).__name__
+                            for env in envs
+                            if not (
+                                callable(getattr(env, "get_state", None)) and callable(getattr(env, "set_state", None))
+                            )
+                        }
+                    ),
                 },
             )
         )
@@ -160,6 +170,16 @@ def _worker_main(conn: Connection, payload: bytes) -> None:
                     infos[i] = _plain_info(info)
                     write_obs(first_row + i, obs)
                 conn.send(("ok", infos))
+            elif command == "get_state":
+                conn.send(("ok", [env.get_state() for env in envs]))
+            elif command == "set_state":
+                try:
+                    for env, state in zip(envs, argument, strict=True):
+                        env.set_state(state)
+                except ValueError as error:  # a state that does not fit: the caller's mistake, the worker lives on
+                    conn.send(("ok", str(error)))
+                else:
+                    conn.send(("ok", None))
             elif command == "render":
                 conn.send(("ok", envs[0].render()))
             elif command == "close":
@@ -253,12 +273,14 @@ class SubprocessBatchedEnv(BatchedEnv):
             child_conn.close()  # so that a dead worker shows as EOF on the parent's end
             self._workers.processes.append(process)
             self._workers.conns.append(parent_conn)
-        hello = self._receive_all()[0]
+        hellos = self._receive_all()
+        hello = hellos[0]
         self.possible_agents = hello["possible_agents"]
         self._observation_spaces = hello["observation_spaces"]
         self._action_spaces = hello["action_spaces"]
         self.metadata = hello["metadata"]
         self.render_mode = hello["render_mode"]
+        self._unsaveable = sorted({name for reply in hellos for name in reply["unsaveable"]})
         self._attach_outputs()
 
     def _attach_outputs(self) -> None:
@@ -311,6 +333,51 @@ class SubprocessBatchedEnv(BatchedEnv):
         everywhere = np.ones(self.num_envs, dtype=bool)
         outputs = [self._copy_out(output) for output, _ in _OUTPUTS]
         return (*outputs, self._stack_infos(infos_per_env, everywhere))  # type: ignore[return-value]
+
+    def get_state(self) -> dict[str, Any]:
+        """Every copy's `get_state()` (gathered from the workers) plus the reset-seed stream.
+
+        The same layout as `LoopedParallelEnv.get_state`, so a checkpoint resumes with or without workers.
+        """
+        if self._unsaveable:
+            raise NotImplementedError(
+                f"{', '.join(self._unsaveable)} has no get_state()/set_state(): its simulation state cannot be saved"
+            )
+        for w in range(self.num_workers):
+            self._send(w, ("get_state", None))
+        copies = [state for reply in self._receive_all() for state in reply]
+        last_obs = [
+            {a: self._out["obs"][a][i].copy() for a in self.possible_agents} if self._ever_reset[i] else {}
+            for i in range(self.num_envs)
+        ]
+        return {"copies": copies, "last_obs": last_obs, "seed_rng": self._seed_rng.bit_generator.state}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what `get_state` (here or of a `LoopedParallelEnv` of the same copies) returned."""
+        if self._unsaveable:
+            raise NotImplementedError(
+                f"{', '.join(self._unsaveable)} has no set_state(): a saved state cannot be restored"
+            )
+        if len(state["copies"]) != self.num_envs or len(state["last_obs"]) != self.num_envs:
+            raise ValueError(f"saved state holds {len(state['copies'])} copies, this env has {self.num_envs}")
+        for i, obs in enumerate(state["last_obs"]):
+            for a, value in obs.items():
+                expected = self._out["obs"][a].shape[1:] if a in self._out["obs"] else None
+                if np.shape(value) != expected:
+                    raise ValueError(
+                        f"saved observation of {a!r} in copy {i} has shape {np.shape(value)}; expected {expected}"
+                    )
+        for w, (lo, hi) in enumerate(self._slices):
+            self._send(w, ("set_state", state["copies"][lo:hi]))
+        problems = [problem for problem in self._receive_all() if problem]
+        if problems:
+            raise ValueError(problems[0])
+        for i, obs in enumerate(state["last_obs"]):
+            for a, value in obs.items():
+                self._out["obs"][a][i] = value
+        self._ever_reset = np.array([bool(obs) for obs in state["last_obs"]])
+        self._seed_rng = np.random.default_rng()
+        self._seed_rng.bit_generator.state = state["seed_rng"]
 
     def render(self) -> np.ndarray | None:
         """Render copy 0 (in worker 0)."""

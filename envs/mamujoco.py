@@ -34,6 +34,9 @@ OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
 # The order in which data arrays are laid out in the gather source; only the arrays an observation uses are copied.
 _SOURCE_ORDER = ("qpos", "qvel", "qfrc_actuator", "cinert", "cvel", "cfrc_ext")
+# Body poses a v5 step reads before it simulates (Ant's torso xpos, Humanoid's centre of mass from xipos). After
+# mj_step they are those of the last substep's start, not of the current qpos, so they are saved, not recomputed.
+_STEP_READS = ("xpos", "xquat", "xmat", "xipos", "ximat")
 
 
 def joints_by_depth(own: Sequence[str], edges: Sequence[Sequence[str]], k: int) -> list[list[str]]:
@@ -327,6 +330,84 @@ class MaMuJoCoEnv(ParallelEnv):
             raise RuntimeError("state() called before reset()")
         return self._state.copy()
 
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue this copy bit for bit (for checkpoints that resume exactly).
+
+        MuJoCo's integration state (time, qpos, qvel, act, the solver's warm start, ctrl, applied forces, ...), one
+        array per component so that a checkpoint names what it holds; the body poses the v5 step reads before it
+        simulates (see `_STEP_READS`); the time limit's step count; the v5 env's random generator (reset noise); the
+        live agents and the last global state.
+        """
+        unwrapped = self.gym_env.unwrapped
+        rng = unwrapped._np_random  # the private field: the public property would create a generator if none exists
+        return {
+            "scenario": self.scenario,
+            "agent_conf": self.agent_conf,
+            "mujoco": {
+                name: _get_mujoco_state(unwrapped.model, unwrapped.data, bit) for name, bit in _mujoco_components()
+            },
+            "kinematics": {name: getattr(unwrapped.data, name).copy() for name in _STEP_READS},
+            "elapsed_steps": _wrapper_attribute(self.gym_env, "_elapsed_steps"),
+            "has_reset": _wrapper_attribute(self.gym_env, "_has_reset"),
+            "np_random": None if rng is None else rng.bit_generator.state,
+            "np_random_seed": unwrapped._np_random_seed,
+            "agents": list(self.agents),
+            "state": None if self._state is None else self._state.copy(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what `get_state` returned, from this task (scenario and agent_conf must match)."""
+        if (
+            not isinstance(state, dict)
+            or not {"scenario", "agent_conf", "mujoco", "kinematics", "agents"} <= state.keys()
+        ):
+            raise ValueError(f"not a MaMuJoCoEnv state (a dict from get_state()): {type(state).__name__}")
+        if (state["scenario"], state["agent_conf"]) != (self.scenario, self.agent_conf):
+            raise ValueError(
+                f"the state is of {state['scenario']} {state['agent_conf']}; "
+                f"this env is {self.scenario} {self.agent_conf}"
+            )
+        unknown = sorted(set(state["agents"]) - set(self.possible_agents))
+        if unknown:
+            raise ValueError(f"the state's agents {unknown} are not agents of this env {self.possible_agents}")
+        unwrapped = self.gym_env.unwrapped
+        model, data = unwrapped.model, unwrapped.data
+        components = dict(_mujoco_components())
+        for name, bit in components.items():
+            size = mujoco.mj_stateSize(model, bit)
+            if name not in state["mujoco"] and size:
+                raise ValueError(f"the state lacks MuJoCo's {name!r} component (saved by another MuJoCo version?)")
+            if name in state["mujoco"] and np.shape(state["mujoco"][name]) != (size,):
+                raise ValueError(
+                    f"MuJoCo state component {name!r} has shape {np.shape(state['mujoco'][name])}; this model needs "
+                    f"({size},)"
+                )
+        for name in _STEP_READS:
+            expected = getattr(data, name).shape
+            if np.shape(state["kinematics"].get(name)) != expected:
+                raise ValueError(
+                    f"saved body poses {name!r} have shape {np.shape(state['kinematics'].get(name))}; "
+                    f"this model needs {expected}"
+                )
+        for name, values in state["mujoco"].items():
+            if name not in components:
+                raise ValueError(f"unknown MuJoCo state component {name!r}; this MuJoCo has {list(components)}")
+            mujoco.mj_setState(model, data, np.asarray(values, dtype=np.float64), components[name])
+        mujoco.mj_forward(model, data)  # derived quantities of the restored state, e.g. for rendering
+        for name in _STEP_READS:
+            getattr(data, name)[:] = state["kinematics"][name]
+        _set_wrapper_attribute(self.gym_env, "_elapsed_steps", state["elapsed_steps"])
+        _set_wrapper_attribute(self.gym_env, "_has_reset", state["has_reset"])
+        if state["np_random"] is None:
+            unwrapped._np_random = None
+        else:
+            rng = np.random.Generator(getattr(np.random, state["np_random"]["bit_generator"])())
+            rng.bit_generator.state = state["np_random"]
+            unwrapped._np_random = rng
+        unwrapped._np_random_seed = state["np_random_seed"]
+        self.agents = list(state["agents"])
+        self._state = None if state["state"] is None else np.array(state["state"])
+
     def render(self) -> np.ndarray | None:
         return self.gym_env.render()
 
@@ -419,6 +500,40 @@ def _state_blocks(unwrapped: Any, state_dim: int) -> dict[str, tuple[int, int]]:
         blocks[name] = (start, array.size - size)
         start += size
     return blocks if start == state_dim else {}
+
+
+def _mujoco_components() -> list[tuple[str, int]]:
+    """MuJoCo's integration state as its elementary components, e.g. ("qpos", mjSTATE_QPOS), in this version."""
+    integration = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+    components = []
+    for name in dir(mujoco.mjtState):
+        bit = int(getattr(mujoco.mjtState, name)) if name.startswith("mjSTATE_") else 0
+        if bit and bit & (bit - 1) == 0 and bit & integration:  # one bit: an elementary component
+            components.append((name[len("mjSTATE_") :].lower(), bit))
+    return sorted(components, key=lambda component: component[1])
+
+
+def _get_mujoco_state(model: mujoco.MjModel, data: mujoco.MjData, bit: int) -> np.ndarray:
+    values = np.empty(mujoco.mj_stateSize(model, bit), dtype=np.float64)
+    mujoco.mj_getState(model, data, values, bit)
+    return values
+
+
+def _wrapper_attribute(env: gymnasium.Env, name: str) -> Any:
+    """The attribute `name` of the first wrapper in `env`'s chain that has it (None if none has)."""
+    while env is not None:
+        if name in vars(env):
+            return vars(env)[name]
+        env = getattr(env, "env", None)
+    return None
+
+
+def _set_wrapper_attribute(env: gymnasium.Env, name: str, value: Any) -> None:
+    while env is not None:
+        if name in vars(env):
+            setattr(env, name, value)
+            return
+        env = getattr(env, "env", None)
 
 
 def _select_headless_gl() -> None:

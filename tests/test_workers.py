@@ -238,3 +238,74 @@ def test_reset_before_step_and_full_reset_first():
             sub.reset(env_mask=np.array([True, False]))
     finally:
         sub.close()
+
+
+def _short_hopper():
+    return mamujoco.parallel_env("Hopper", "3x1", 1, max_episode_steps=9)  # time limits as well as falls
+
+
+def test_saved_state_continues_bit_for_bit_with_or_without_workers():
+    """A state saved from workers restores into workers and into a LoopedParallelEnv, and the other way round."""
+    num_envs = 3
+    rng = np.random.default_rng(0)
+    actions = [{a: rng.uniform(-1, 1, (num_envs, 1)) for a in ("agent_0", "agent_1", "agent_2")} for _ in range(30)]
+    sub = VectorEnv(SubprocessBatchedEnv([_short_hopper] * num_envs, num_workers=2))
+    looped = VectorEnv(LoopedParallelEnv([_short_hopper] * num_envs))
+    fresh_sub = VectorEnv(SubprocessBatchedEnv([_short_hopper] * num_envs, num_workers=2))
+    try:
+        sub.reset(seed=5)
+        for step in actions[:6]:
+            sub.step(step)
+        saved = sub.get_state()
+        expected = tuple(sub.step(step) for step in actions[6:])
+        assert np.sum([out[4]["done"] for out in expected]) >= 2 * num_envs, "the run must cross episode ends"
+
+        looped.reset(seed=99)
+        looped.set_state(saved)
+        assert_same(tuple(looped.step(step) for step in actions[6:]), expected, "looped from workers' state")
+
+        fresh_sub.reset(seed=42)
+        fresh_sub.step(actions[0])
+        fresh_sub.set_state(saved)
+        assert_same(tuple(fresh_sub.step(step) for step in actions[6:]), expected, "workers from workers' state")
+
+        looped.reset(seed=5)
+        for step in actions[:6]:
+            looped.step(step)
+        fresh_sub.set_state(looped.get_state())
+        assert_same(tuple(fresh_sub.step(step) for step in actions[6:]), expected, "workers from a looped state")
+    finally:
+        for env in (sub, looped, fresh_sub):
+            env.close()
+
+
+def test_state_of_an_env_without_get_state_raises_not_implemented():
+    sub = SubprocessBatchedEnv([_broken_env_factory("none")] * 2, num_workers=1)
+    try:
+        sub.reset(seed=0)
+        with pytest.raises(NotImplementedError, match="Broken has no get_state"):
+            sub.get_state()
+        with pytest.raises(NotImplementedError, match="Broken has no set_state"):
+            sub.set_state({"copies": [{}, {}], "last_obs": [{}, {}], "seed_rng": {}})
+        sub.step({"a": np.zeros((2, 1), np.float32)})  # the workers are still there
+    finally:
+        sub.close()
+
+
+def test_a_state_that_does_not_fit_raises_and_the_workers_live_on():
+    sub = SubprocessBatchedEnv([HOPPER] * 2, num_workers=2)
+    other = SubprocessBatchedEnv([functools.partial(mamujoco.parallel_env, "Walker2d", "2x3", 1)] * 2, num_workers=1)
+    try:
+        sub.reset(seed=0)
+        other.reset(seed=0)
+        with pytest.raises(ValueError, match="saved state holds 3 copies, this env has 2"):
+            sub.set_state({**sub.get_state(), "copies": [{}] * 3})
+        walker = other.get_state()
+        walker["last_obs"] = sub.get_state()["last_obs"]  # shapes that fit, so the copies' own check speaks
+        with pytest.raises(ValueError, match="the state is of Walker2d 2x3; this env is Hopper 3x1"):
+            sub.set_state(walker)
+        out = sub.step({a: np.zeros((2, 1), np.float32) for a in sub.possible_agents})
+        assert out[0]["agent_0"].shape == (2, *sub.observation_space("agent_0").shape)
+    finally:
+        sub.close()
+        other.close()
