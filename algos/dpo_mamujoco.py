@@ -2,7 +2,6 @@
 import functools
 import os
 import random
-import tempfile
 import time
 from dataclasses import dataclass
 
@@ -43,7 +42,11 @@ class Args:
     video_size: int = 240
     """width and height of the recorded frames in pixels"""
     save_model: bool = False
-    """whether to save the final model into `runs/{run_name}`"""
+    """save a checkpoint (networks, optimizers, normalisers, RNG and env states) to `runs/{run_name}` periodically"""
+    save_interval: int = 50
+    """iterations between checkpoints when `--save-model` is on (the last iteration is always saved)"""
+    resume: str | None = None
+    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
     log_interval: int = 10
     """print a progress line every this many iterations"""
 
@@ -129,6 +132,7 @@ def check_args(args: Args) -> None:
         if not getattr(args, name) > 1:
             raise ValueError(f"--{name} must be > 1, got {getattr(args, name)}")
     for name in (
+        "save_interval",
         "torch_threads",
         "num_envs",
         "num_steps",
@@ -299,6 +303,10 @@ class RunningMeanStd:
     def state_dict(self) -> dict:
         return {"mean": self.mean, "var": self.var, "count": self.count}
 
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var = state["mean"].to(self.mean.device), state["var"].to(self.var.device)
+        self.count = state["count"]
+
 
 def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
     """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
@@ -371,14 +379,55 @@ def save_gif(frames: list[np.ndarray], path: str, fps: float) -> None:
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
 
 
+def save_checkpoint(path: str, checkpoint: dict) -> None:
+    """Write then rename, so a kill never leaves a torn checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
+    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
+    try:
+        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
+    except Exception as error:
+        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
+    script = os.path.basename(__file__)
+    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
+        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    if "envs" not in checkpoint:
+        raise ValueError(f"--resume {path!r} is a final model without the run's state (saved before --resume existed)")
+    for key in ("agents", "obs_rms", "beta1", "beta2"):  # a diverged run's weights or betas would only train on garbage
+        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
+        for tensor_name, tensor in saved_tensors:
+            if not torch.isfinite(torch.as_tensor(tensor)).all():
+                where = f"{key}.{tensor_name}" if tensor_name else key
+                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
+    saved = Args(**checkpoint["args"])
+    defaults = Args()
+    for name, value in vars(args).items():
+        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
+            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
+    saved.resume = path
+    if args.total_timesteps != defaults.total_timesteps:
+        saved.total_timesteps = args.total_timesteps
+    return checkpoint, saved
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint, args = load_checkpoint(args.resume, args)
     check_args(args)
     args.agent_conf = args.agent_conf or PAPER_PARTITIONS[args.env_id]
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = (
+        checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
     if args.track:
         import wandb
 
@@ -389,12 +438,16 @@ if __name__ == "__main__":
             config=vars(args),
             name=run_name,
             save_code=True,
+            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
+            resume="allow" if checkpoint else None,
         )
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-    )
+    # a resumed run drops whatever a killed run logged after its last checkpoint
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+        )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -455,17 +508,38 @@ if __name__ == "__main__":
         return obs_rms.normalize(raw)
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
+    global_step, start_iteration = 0, 1
     start_time = time.time()
     next_obs_np, _ = envs.reset(seed=args.seed)
     next_obs = observe(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
+    mean_return = mean_length = float("nan")
+    if checkpoint:  # continue exactly where the saved run stood
+        agents.load_state_dict(checkpoint["agents"])
+        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
+        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
+        beta1, beta2 = checkpoint["beta1"].to(device), checkpoint["beta2"].to(device)
+        obs_rms.load_state_dict(checkpoint["obs_rms"])
+        return_rms.load_state_dict(checkpoint["return_rms"])
+        discounted_return = checkpoint["discounted_return"].to(device)
+        envs.set_state(checkpoint["envs"])
+        next_obs, next_done = checkpoint["next_obs"].to(device), checkpoint["next_done"].to(device)
+        global_step, start_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
+        mean_return, mean_length = checkpoint["mean_return"], checkpoint["mean_length"]
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        print(
+            f"resumed {run_name} from {args.resume} at iteration {checkpoint['iteration']}, global_step {global_step}"
+        )
+    start_step = global_step  # SPS counts this process's steps only
+    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
     video_frames: list[np.ndarray] | None = None  # frames of copy 0's episode being recorded, None when not recording
     video_step = 0  # steps of the episode being recorded so far
-    copy0_at_start = True  # copy 0 is at the first step of an episode: where a recording may begin
-    mean_return = mean_length = float("nan")
+    # copy 0 is at the first step of an episode: where a recording may begin
+    copy0_at_start = bool(next_done[0].any()) if checkpoint else True
 
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             for optimizer in (actor_optimizer, critic_optimizer):
@@ -620,7 +694,7 @@ if __name__ == "__main__":
         if not args.sqrt_penalty:
             beta1 = torch.zeros_like(beta1)
         update_seconds = time.time() - update_start
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
@@ -642,24 +716,39 @@ if __name__ == "__main__":
                 flush=True,
             )
 
+        if args.save_model and (iteration % args.save_interval == 0 or iteration == args.num_iterations):
+            save_checkpoint(
+                model_path,
+                {
+                    "script": os.path.basename(__file__),
+                    "script_path": os.path.abspath(__file__),
+                    "args": vars(args),
+                    "run_name": run_name,
+                    "wandb_id": wandb.run.id if args.track else None,
+                    "iteration": iteration,
+                    "global_step": global_step,
+                    "agents": agents.state_dict(),
+                    "obs_rms": obs_rms.state_dict(),  # the policy acts on observations normalised by these statistics
+                    "return_rms": return_rms.state_dict(),
+                    "discounted_return": discounted_return,
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "critic_optimizer": critic_optimizer.state_dict(),
+                    "beta1": beta1,
+                    "beta2": beta2,
+                    "envs": envs.get_state(),
+                    "next_obs": next_obs,
+                    "next_done": next_done,
+                    "mean_return": mean_return,
+                    "mean_length": mean_length,
+                    "rng": {
+                        "python": random.getstate(),
+                        "numpy": np.random.get_state(),
+                        "torch": torch.get_rng_state(),
+                    },
+                },
+            )
+
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
-        checkpoint = {
-            "script": os.path.basename(__file__),
-            "script_path": os.path.abspath(__file__),
-            "agents": agents.state_dict(),
-            "obs_rms": obs_rms.state_dict(),  # the policy acts on observations normalised by these statistics
-            "return_rms": return_rms.state_dict(),
-            "actor_optimizer": actor_optimizer.state_dict(),
-            "critic_optimizer": critic_optimizer.state_dict(),
-            "beta1": beta1,
-            "beta2": beta2,
-            "args": vars(args),
-            "global_step": global_step,
-        }
-        with tempfile.NamedTemporaryFile(dir=os.path.dirname(model_path), delete=False) as tmp:
-            torch.save(checkpoint, tmp)  # write then rename, so a kill never leaves a torn file
-        os.replace(tmp.name, model_path)
         print(f"model saved to {model_path}")
 
     print(f"final episodic return {mean_return:.2f}, episodic length {mean_length:.0f} (last episodes logged)")

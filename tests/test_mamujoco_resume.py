@@ -7,6 +7,8 @@ import pickle
 
 import numpy as np
 import pytest
+import torch
+from scripts_support import run_script, scalars
 
 from cleandpo.envs import mamujoco
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
@@ -133,3 +135,59 @@ def test_a_state_that_does_not_fit_raises_a_clear_error(change, match):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=match):
         env.set_state(change(env.get_state()))
+
+
+# 4 iterations of 2 copies x 8 steps; 13-step episodes, so the save after iteration 2 (32 steps) falls mid-episode
+SCRIPT_RUN = [
+    "--env-id",
+    "Hopper",
+    "--num-envs",
+    "2",
+    "--num-steps",
+    "8",
+    "--episode-length",
+    "13",
+    "--update-epochs",
+    "2",
+    "--hidden-size",
+    "16",
+    "--save-model",
+    "--save-interval",
+    "2",
+]
+WALL_CLOCK = {"charts/SPS", "perf/rollout_seconds", "perf/update_seconds"}
+
+
+def logged(run_dir) -> dict[str, list[tuple[int, float]]]:
+    return {tag: values for tag, values in scalars(run_dir).items() if tag not in WALL_CLOCK}
+
+
+@pytest.mark.parametrize("script", ["dpo_mamujoco", "ippo_mamujoco"])
+def test_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    whole.mkdir(), split.mkdir()
+    result = run_script(script, [*SCRIPT_RUN, "--total-timesteps", "64"], whole)
+    assert result.returncode == 0, result.stderr[-3000:]
+    result = run_script(script, [*SCRIPT_RUN, "--total-timesteps", "32"], split)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = split.glob("runs/*/*.cleandpo_model")
+    saved = torch.load(checkpoint, weights_only=False)
+    assert saved["iteration"] == 2 and not saved["next_done"].any(), "the save must fall mid-episode"
+    result = run_script(script, ["--resume", str(checkpoint), "--total-timesteps", "64"], split)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at iteration 2, global_step 32" in result.stdout
+    expected, got = logged(whole), logged(split)
+    assert "charts/episodic_return" in expected and len(expected["losses/value_loss"]) == 4
+    assert got == expected
+    final = torch.load(checkpoint, weights_only=False)
+    assert final["global_step"] == 64 and final["iteration"] == 4
+    assert "obs_rms" in final and len(final["envs"]["env"]["copies"]) == 2
+
+
+def test_a_checkpoint_of_the_other_script_is_rejected(tmp_path):
+    result = run_script("ippo_mamujoco", [*SCRIPT_RUN, "--total-timesteps", "16"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    result = run_script("dpo_mamujoco", ["--resume", str(checkpoint)], tmp_path)
+    assert result.returncode != 0
+    assert f"--resume '{checkpoint}' is a checkpoint of 'ippo_mamujoco.py', not of 'dpo_mamujoco.py'" in result.stderr
