@@ -1,7 +1,6 @@
 # Independent Q-learning (a DQN per agent) on the random stochastic game; docs: docs/results/stochastic_game.md
 import os
 import random
-import tempfile
 import time
 from dataclasses import dataclass
 
@@ -34,7 +33,12 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     save_model: bool = False
-    """whether to save the final model into `runs/{run_name}`"""
+    """save a checkpoint (networks, optimizer, replay memory, RNG and env states) to `runs/{run_name}` periodically and
+    at the end"""
+    save_interval: int = 1000
+    """vector steps (one step of every copy) between checkpoints when `--save-model` is on"""
+    resume: str | None = None
+    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
     eval_frequency: int = 6400
     """compute the exact return of the greedy joint policy (and print progress) every this many joint steps"""
 
@@ -98,6 +102,7 @@ def check_args(args: Args) -> None:
         "target_network_frequency",
         "train_frequency",
         "hidden_size",
+        "save_interval",
     ):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -214,10 +219,51 @@ def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], global_
             )
 
 
+def save_checkpoint(path: str, checkpoint: dict) -> None:
+    """Write then rename, so a kill never leaves a torn checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
+    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
+    try:
+        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
+    except Exception as error:
+        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
+    script = os.path.basename(__file__)
+    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
+        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    if "replay" not in checkpoint:
+        raise ValueError(f"--resume {path!r} holds no replay memory (a final model of an older version): start afresh")
+    for key in ("q_network", "target_network"):  # a diverged run's weights would only train on garbage
+        for tensor_name, tensor in checkpoint[key].items():
+            if not torch.isfinite(tensor).all():
+                raise ValueError(
+                    f"--resume {path!r} holds non-finite values in {key}.{tensor_name}: the saved run had diverged"
+                )
+    saved = Args(**checkpoint["args"])
+    defaults = Args()
+    for name, value in vars(args).items():
+        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
+            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
+    saved.resume = path
+    if args.total_timesteps != defaults.total_timesteps:
+        saved.total_timesteps = args.total_timesteps
+    return checkpoint, saved
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint, args = load_checkpoint(args.resume, args)
     check_args(args)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = (
+        checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
     if args.track:
         import wandb
 
@@ -228,12 +274,16 @@ if __name__ == "__main__":
             config=vars(args),
             name=run_name,
             save_code=True,
+            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
+            resume="allow" if checkpoint else None,
         )
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-    )
+    # a resumed run drops whatever a killed run logged after its last checkpoint
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+        )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -277,10 +327,32 @@ if __name__ == "__main__":
     obs_np, _ = envs.reset(seed=args.seed)
     obs = stack(obs_np)
     num_vector_steps = args.total_timesteps // args.num_envs
-    episode_returns, gradient_steps = [], 0
+    episode_returns, gradient_steps, start_vector_step = [], 0, 0
     previous_true_return, non_decreasing, evaluations = None, 0, 0
     td_loss = old_val = torch.zeros(())
-    for vector_step in range(num_vector_steps):
+    if checkpoint:  # continue exactly where the saved run stood
+        q_network.load_state_dict(checkpoint["q_network"])
+        target_network.load_state_dict(checkpoint["target_network"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        replay = checkpoint["replay"]
+        filled = len(replay["actions"])
+        # observations are one-hot states (the env's contract), so the memory is saved as state indices
+        rb_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["obs_states"]]
+        rb_next_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["next_obs_states"]]
+        rb_actions[:filled], rb_rewards[:filled] = replay["actions"], replay["rewards"]
+        rb_terminated[:filled], rb_pos, rb_full = replay["terminated"], replay["pos"], replay["full"]
+        envs.set_state(checkpoint["envs"])
+        obs = checkpoint["obs"]
+        start_vector_step, gradient_steps = checkpoint["vector_step"] + 1, checkpoint["gradient_steps"]
+        episode_returns = list(checkpoint["episode_returns"])
+        previous_true_return, non_decreasing, evaluations = checkpoint["monotonic"]
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        print(f"resumed {run_name} from {args.resume} at global_step {checkpoint['global_step']}")
+    start_step = start_vector_step * args.num_envs  # SPS counts this process's steps only
+    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
+    for vector_step in range(start_vector_step, num_vector_steps):
         global_step = (vector_step + 1) * args.num_envs
         # ALGO LOGIC: put action logic here
         epsilon = linear_schedule(
@@ -344,7 +416,7 @@ if __name__ == "__main__":
                 evaluations += 1
             previous_true_return = true_return
             normalized_score = (true_return - random_return) / (optimal_return - random_return)
-            sps = int(global_step / (time.time() - start_time))
+            sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/true_return", true_return, global_step)
             writer.add_scalar("charts/optimal_return", optimal_return, global_step)
             writer.add_scalar("charts/normalized_score", normalized_score, global_step)
@@ -364,20 +436,45 @@ if __name__ == "__main__":
                 flush=True,
             )
 
+        last_step = vector_step == num_vector_steps - 1
+        if args.save_model and ((vector_step + 1) % args.save_interval == 0 or last_step):
+            filled = args.buffer_size if rb_full else rb_pos
+            save_checkpoint(
+                model_path,
+                {
+                    "script": os.path.basename(__file__),
+                    "script_path": os.path.abspath(__file__),
+                    "args": vars(args),
+                    "run_name": run_name,
+                    "wandb_id": wandb.run.id if args.track else None,
+                    "vector_step": vector_step,
+                    "global_step": global_step,
+                    "gradient_steps": gradient_steps,
+                    "q_network": q_network.state_dict(),
+                    "target_network": target_network.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "replay": {
+                        "obs_states": rb_obs[:filled].argmax(-1).astype(np.int32),
+                        "next_obs_states": rb_next_obs[:filled].argmax(-1).astype(np.int32),
+                        "actions": rb_actions[:filled].copy(),
+                        "rewards": rb_rewards[:filled].copy(),
+                        "terminated": rb_terminated[:filled].copy(),
+                        "pos": rb_pos,
+                        "full": rb_full,
+                    },
+                    "envs": envs.get_state(),
+                    "obs": obs,
+                    "episode_returns": list(episode_returns),
+                    "monotonic": (previous_true_return, non_decreasing, evaluations),
+                    "rng": {
+                        "python": random.getstate(),
+                        "numpy": np.random.get_state(),
+                        "torch": torch.get_rng_state(),
+                    },
+                },
+            )
+
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
-        checkpoint = {
-            "script": os.path.basename(__file__),
-            "script_path": os.path.abspath(__file__),
-            "q_network": q_network.state_dict(),
-            "target_network": target_network.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "args": vars(args),
-            "global_step": global_step,
-        }
-        with tempfile.NamedTemporaryFile(dir=os.path.dirname(model_path), delete=False) as tmp:
-            torch.save(checkpoint, tmp)  # write then rename, so a kill never leaves a torn file
-        os.replace(tmp.name, model_path)
         print(f"model saved to {model_path}")
 
     true_return = game.policy_return(greedy_policy_table(q_network, game.num_states, num_agents, device))

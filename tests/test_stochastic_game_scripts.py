@@ -224,3 +224,37 @@ def test_a_numerical_fault_stops_training_with_where_and_when(tmp_path):
     assert result.returncode != 0
     assert "FloatingPointError" in result.stderr
     assert re.search(r"became non-finite .* at iteration 1, global_step 6", result.stderr), result.stderr[-2000:]
+
+
+IQL_RESUME_RUN = [
+    *["--num-states", "8", "--num-agents", "2", "--num-actions", "3", "--num-envs", "2", "--learning-starts", "10"],
+    *["--batch-size", "8", "--eval-frequency", "20", "--save-model", "--save-interval", "20"],
+    *["--start-e", "0.3", "--end-e", "0.3"],  # a constant epsilon: the schedule does not depend on the total
+]
+
+
+def test_iql_resumed_run_matches_the_uninterrupted_one(tmp_path):
+    """The replay memory, target network, optimizer, env and RNG states all travel in the checkpoint."""
+    whole, split = tmp_path / "whole", tmp_path / "split"
+    whole.mkdir(), split.mkdir()
+    result = run_script("iql_stochastic_game", [*IQL_RESUME_RUN, "--total-timesteps", "200"], whole)
+    assert result.returncode == 0, result.stderr[-3000:]
+    result = run_script("iql_stochastic_game", [*IQL_RESUME_RUN, "--total-timesteps", "120"], split)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = split.glob("runs/*/*.cleandpo_model")
+    saved = torch.load(checkpoint, weights_only=False)
+    assert saved["global_step"] == 120 and len(saved["replay"]["actions"]) == 120
+    result = run_script("iql_stochastic_game", ["--resume", str(checkpoint), "--total-timesteps", "200"], split)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "resumed" in result.stdout and "at global_step 120" in result.stdout
+    expected = {tag: values for tag, values in scalars(whole).items() if tag != "charts/SPS"}
+    got = {tag: values for tag, values in scalars(split).items() if tag != "charts/SPS"}
+    assert got == expected and len(expected["losses/td_loss"]) == 10
+    assert torch.load(checkpoint, weights_only=False)["global_step"] == 200
+
+
+def test_iql_resume_rejects_another_scripts_checkpoint(tmp_path):
+    path = tmp_path / "dpo.cleandpo_model"
+    torch.save({"script": "dpo_stochastic_game.py", "args": {}}, path)
+    result = run_script("iql_stochastic_game", ["--resume", str(path)], tmp_path)
+    assert result.returncode != 0 and "is a checkpoint of 'dpo_stochastic_game.py'" in result.stderr
