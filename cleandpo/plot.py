@@ -10,6 +10,7 @@ Example::
 
     python -m cleandpo.plot results/stochastic_game --metric charts/normalized_score \\
         --hline 1.0 --hline-label "global optimum" --out docs/results/stochastic_game
+    python -m cleandpo.plot results/mpe --hline simple_spread=-18.7 line_control=-22.4 circle_control=-16.4
 """
 
 from __future__ import annotations
@@ -138,9 +139,17 @@ def marl_eval_json(curves: Curves, metric: str, env_name: str) -> dict:
 
 
 def plot(
-    curves: Curves, metric: str, out: Path, hline: float | None = None, hline_label: str = "", title: str = ""
+    curves: Curves,
+    metric: str,
+    out: Path,
+    hline: float | dict[str, float] | None = None,
+    hline_label: str = "",
+    title: str = "",
 ) -> list[Path]:
-    """One panel per task, mean and 95% bootstrap band per algorithm; writes ``out``.png and ``out``.pdf."""
+    """One panel per task, mean and 95% bootstrap band per algorithm; writes ``out``.png and ``out``.pdf.
+
+    `hline` is one reference level for every panel or a level per task (e.g. each task's random-policy return).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -157,8 +166,9 @@ def plot(
             low, high = bootstrap_ci(values, np.mean)
             ax.plot(grid, values.mean(0), color=colours[algo], label=f"{algo} ({len(values)} seeds)")
             ax.fill_between(grid, low, high, color=colours[algo], alpha=0.2, linewidth=0)
-        if hline is not None:
-            ax.axhline(hline, color="black", linestyle="--", linewidth=1, label=hline_label or None)
+        level = hline.get(task) if isinstance(hline, dict) else hline
+        if level is not None:
+            ax.axhline(level, color="black", linestyle="--", linewidth=1, label=hline_label or None)
         ax.set_title(task if not title else f"{title}: {task}")
         ax.set_xlabel("environment steps (joint)")
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
@@ -190,12 +200,37 @@ def parse_references(entries: list[str]) -> dict[str, tuple[float, float]]:
     return references
 
 
+def parse_hlines(entries: list[str] | None, tasks: list[str]) -> float | dict[str, float] | None:
+    """``VALUE`` (every panel) or ``TASK=VALUE`` entries (one per task) into `plot`'s `hline`."""
+    if not entries:
+        return None
+    if len(entries) == 1 and "=" not in entries[0]:
+        try:
+            return float(entries[0])
+        except ValueError:
+            raise ValueError(f"--hline {entries[0]!r} must be a number or 'TASK=VALUE' entries") from None
+    levels = {}
+    for entry in entries:
+        task, sep, value = entry.partition("=")
+        try:
+            levels[task] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ValueError(f"--hline {entry!r} must look like 'TASK=VALUE' (e.g. 'simple_spread=-19.5')")
+        if task not in tasks:
+            raise ValueError(f"--hline {entry!r}: {task!r} is not a task here; tasks: {', '.join(tasks)}")
+    return levels
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cleandpo.plot", description=__doc__.split("\n\n")[0])
     parser.add_argument("root", type=Path, help="a cleandpo.benchmark results folder")
     parser.add_argument("--metric", default="charts/episodic_return")
     parser.add_argument("--out", type=Path, help="figure path without suffix (default ROOT/<metric>)")
-    parser.add_argument("--hline", type=float, help="draw a reference level (e.g. the optimum)")
+    parser.add_argument(
+        "--hline", nargs="+", help="a reference level: VALUE for every panel, or TASK=VALUE per task (e.g. random)"
+    )
     parser.add_argument("--hline-label", default="")
     parser.add_argument("--title", default="")
     parser.add_argument("--final-fraction", type=float, default=0.1, help="share of each run's last points scored")
@@ -207,10 +242,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         references = parse_references(args.reference)
         curves = load_curves(args.root, args.metric)
+        hline = parse_hlines(args.hline, sorted(curves))
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or args.root / args.metric.replace("/", "_")
-    for path in plot(curves, args.metric, out, args.hline, args.hline_label, args.title):
+    for path in plot(curves, args.metric, out, hline, args.hline_label, args.title):
         print(f"wrote {path}")
     table = markdown_table(aggregate_table(final_scores(curves, args.final_fraction), references))
     table_path = out.parent / f"{out.name}_table.md"  # beside the figure, never over a page of the same name

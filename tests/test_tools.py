@@ -207,3 +207,34 @@ def test_evaluate_rejects_what_is_not_a_checkpoint(tmp_path):
         evaluate.evaluate(str(tmp_path / "junk"))
     with pytest.raises(ValueError, match="--episodes must be >= 1"):
         evaluate.evaluate(str(tmp_path / "junk"), episodes=0)
+
+
+def test_reference_lines_one_for_all_panels_or_one_per_task(tmp_path):
+    for task in ("spread", "line"):
+        write_run(tmp_path / "res", task, "DPO", 1, [float(i) for i in range(10)])
+    tasks = ["line", "spread"]
+    assert plot.parse_hlines(None, tasks) is None
+    assert plot.parse_hlines(["1.5"], tasks) == 1.5
+    assert plot.parse_hlines(["spread=-19.5", "line=2"], tasks) == {"spread": -19.5, "line": 2.0}
+    with pytest.raises(ValueError, match="'circle' is not a task here; tasks: line, spread"):
+        plot.parse_hlines(["circle=1"], tasks)
+    with pytest.raises(ValueError, match="must look like 'TASK=VALUE'"):
+        plot.parse_hlines(["spread=low", "line=2"], tasks)
+    with pytest.raises(ValueError, match="must be a number or 'TASK=VALUE'"):
+        plot.parse_hlines(["high"], tasks)
+
+    curves = plot.load_curves(tmp_path / "res", "charts/episodic_return")
+    from PIL import Image
+
+    def pixels(name: str, hline) -> np.ndarray:
+        (png, _) = plot.plot(curves, "charts/episodic_return", tmp_path / name, hline)
+        return np.asarray(Image.open(png).convert("L"), dtype=float)
+
+    plain, spread_only = pixels("plain", None), pixels("spread_only", {"spread": 4.5})
+    changed_columns = np.flatnonzero(np.abs(plain - spread_only).sum(0) > 0)
+    width = plain.shape[1]
+    assert changed_columns.size and changed_columns.min() > width // 2  # only the second panel ('spread') changed
+    result = run_tool("cleandpo.plot", "res", "--hline", "line=1", "spread=2", "--out", "fig", cwd=tmp_path)
+    assert result.returncode == 0 and (tmp_path / "fig.png").exists(), result.stderr
+    result = run_tool("cleandpo.plot", "res", "--hline", "circle=1", cwd=tmp_path)
+    assert result.returncode != 0 and "'circle' is not a task here" in result.stderr
