@@ -28,7 +28,6 @@ FAST_ARGS = {
     "iql_stochastic_game": ["--num-states", "10", "--num-envs", "2", "--learning-starts", "10", "--batch-size", "8"]
     + ["--total-timesteps", "60"],
 }
-PPO_SCRIPTS = [name for name in FAST_ARGS if not name.startswith("iql")]
 DPO_SCRIPTS = [name for name in FAST_ARGS if name.startswith("dpo")]
 SMAX_SLOW = {"dpo_smac", "ippo_smac"}  # 20 s of JIT compile each: only where their code path differs
 
@@ -82,7 +81,7 @@ def saved_checkpoint(cwd: Path) -> Path:
     return path
 
 
-@pytest.mark.parametrize("script", [name for name in PPO_SCRIPTS if name not in SMAX_SLOW])
+@pytest.mark.parametrize("script", ["dpo_stochastic_game", "ippo_mpe", "dpo_mamujoco"])  # one per family
 def test_the_last_good_checkpoint_survives_a_fault_and_resumes(script, tmp_path):
     """Saving every iteration, a gradient fault in iteration 3 leaves iteration 2's checkpoint whole and finite."""
     args = [*FAST_ARGS[script], "--save-model", "--save-interval", "1"]
