@@ -1,7 +1,6 @@
 # DPO on SMAC maps (StarCraft II via oxwhirl/smac, or JaxMARL's SMAX); docs: docs/results/smac.md
 import os
 import random
-import tempfile
 import time
 from dataclasses import dataclass
 
@@ -34,7 +33,11 @@ class Args:
     wandb_entity: str | None = None
     """the entity (team) of wandb's project"""
     save_model: bool = False
-    """whether to save the final model into `runs/{run_name}`"""
+    """save a checkpoint (networks, optimizers, RNG and env states) to `runs/{run_name}` periodically and at the end"""
+    save_interval: int = 50
+    """iterations between checkpoints when `--save-model` is on"""
+    resume: str | None = None
+    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
     log_interval: int = 10
     """print a progress line every this many iterations"""
     eval_interval: int = 10
@@ -116,6 +119,7 @@ def check_args(args: Args) -> str:
         if not getattr(args, name) > 1:
             raise ValueError(f"--{name} must be > 1, got {getattr(args, name)}")
     for name in (
+        "save_interval",
         "torch_threads",
         "num_envs",
         "num_steps",
@@ -145,27 +149,20 @@ def check_args(args: Args) -> str:
         )
     if args.backend not in smac.BACKENDS:
         raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
-    backend = smac.choose_backend(args.backend, args.map_name)
-    if backend == "smax":
-        maps = smac.smax_maps()
-        if args.map_name in smac.SMAC_MAPS_WITH_MEDIVACS:
-            raise ValueError(
-                f"--map-name {args.map_name!r} needs medivacs, which SMAX lacks; use --backend sc2 (StarCraft II). "
-                f"valid SMAX maps: {', '.join(maps)}"
-            )
-        if args.map_name not in maps:
-            raise ValueError(f"--map-name {args.map_name!r} is not a SMAX map; valid: {', '.join(maps)}")
-    else:
-        problems = smac.sc2_problems(args.map_name)
-        if problems:
-            raise ValueError(f"--backend sc2 cannot run --map-name {args.map_name!r}: {'; '.join(problems)}")
-    return backend
+    try:
+        return smac.check_map(args.map_name, args.backend)
+    except ValueError as error:
+        raise ValueError(f"--map-name {args.map_name!r} with --backend {args.backend}: {error}") from None
 
 
-def make_env(args: Args, num_envs: int) -> VectorEnv:
+def make_env(args: Args, num_envs: int | None = None) -> VectorEnv:
+    """`num_envs` copies (default `--num-envs`, what `cleandpo.evaluate` gets) of the map on the resolved backend."""
     return VectorEnv(
         smac.batched_env(
-            map_name=args.map_name, num_envs=num_envs, backend=args.backend_used, episode_limit=args.episode_limit
+            map_name=args.map_name,
+            num_envs=args.num_envs if num_envs is None else num_envs,
+            backend=args.backend_used or args.backend,
+            episode_limit=args.episode_limit,
         )
     )
 
@@ -312,13 +309,90 @@ def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iterati
             )
 
 
+def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
+    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`.
+
+    Each agent chooses among the legal actions of `infos["action_mask"]` only (greedy: the most probable one).
+    """
+    args = Args(**checkpoint["args"])
+    obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
+    num_actions = envs.single_action_spaces[envs.agents[0]].n
+    agents = Agents(len(envs.agents), obs_size, num_actions, args.hidden_size).to(device)
+    agents.load_state_dict(checkpoint["agents"])
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
+        mask = np.stack([infos["action_mask"][a] for a in envs.agents], axis=1)
+        with torch.no_grad():
+            logprobs = agents.get_logprobs(x, torch.as_tensor(mask, dtype=torch.bool, device=device))
+        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
+        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
+
+    return act
+
+
+def env_state(envs: VectorEnv) -> dict | None:
+    """The env's state for a checkpoint; None on sc2, which cannot save a game (a resumed run starts new episodes)."""
+    try:
+        return envs.get_state()
+    except NotImplementedError:
+        return None
+
+
+def save_checkpoint(path: str, checkpoint: dict) -> None:
+    """Write then rename, so a kill never leaves a torn checkpoint."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    torch.save(checkpoint, f"{path}.tmp")
+    os.replace(f"{path}.tmp", path)
+
+
+def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
+    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
+    try:
+        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
+    except Exception as error:
+        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
+    script = os.path.basename(__file__)
+    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
+        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    for key in ("agents", "beta1", "beta2"):  # a diverged run's weights or betas would only train on garbage
+        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
+        for tensor_name, tensor in saved_tensors:
+            if not torch.isfinite(tensor).all():
+                where = f"{key}.{tensor_name}" if tensor_name else key
+                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
+    saved = Args(**checkpoint["args"])
+    defaults = Args()
+    for name, value in vars(args).items():
+        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
+            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
+    saved.resume = path
+    if args.total_timesteps != defaults.total_timesteps:
+        saved.total_timesteps = args.total_timesteps
+    return checkpoint, saved
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    args.backend_used = check_args(args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint, args = load_checkpoint(args.resume, args)
+    backend_used = check_args(args)
+    if checkpoint and backend_used != args.backend_used:
+        raise ValueError(
+            f"--resume {args.resume!r}: the run used backend {args.backend_used!r}, but --backend {args.backend} "
+            f"resolves to {backend_used!r} here"
+        )
+    args.backend_used = backend_used
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
-    run_name = f"{args.backend_used}_{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_name = (
+        checkpoint["run_name"]
+        if checkpoint
+        else f"{args.backend_used}_{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
     if args.track:
         import wandb
 
@@ -329,12 +403,16 @@ if __name__ == "__main__":
             config=vars(args),
             name=run_name,
             save_code=True,
+            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
+            resume="allow" if checkpoint else None,
         )
-    writer = SummaryWriter(f"runs/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-    )
+    # a resumed run drops whatever a killed run logged after its last checkpoint
+    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
+    if not checkpoint:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+        )
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -395,16 +473,37 @@ if __name__ == "__main__":
         return float(episode_return.mean()), float(won.mean())
 
     # TRY NOT TO MODIFY: start the game
-    global_step = 0
+    global_step, start_iteration = 0, 1
     start_time = time.time()
     next_obs_np, next_infos = envs.reset(seed=args.seed)
     next_obs = to_tensor(next_obs_np)
     next_mask, next_alive = to_tensor(next_infos["action_mask"], torch.bool), to_tensor(next_infos["alive"])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
+    if checkpoint:  # continue exactly where the saved run stood
+        agents.load_state_dict(checkpoint["agents"])
+        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
+        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
+        beta1, beta2 = checkpoint["beta1"].to(device), checkpoint["beta2"].to(device)
+        if checkpoint["envs"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
+            print("note: this backend saves no env state; the resumed run starts new episodes")
+        else:
+            envs.set_state(checkpoint["envs"])
+            eval_envs.set_state(checkpoint["eval_envs"])
+            next_obs, next_mask = checkpoint["next_obs"].to(device), checkpoint["next_mask"].to(device)
+            next_alive, next_done = checkpoint["next_alive"].to(device), checkpoint["next_done"].to(device)
+        global_step, start_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        print(
+            f"resumed {run_name} from {args.resume} at iteration {checkpoint['iteration']}, global_step {global_step}"
+        )
+    start_step = global_step  # SPS counts this process's steps only
+    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
     mean_return = win_rate = eval_return = eval_win_rate = float("nan")
 
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             for optimizer in (actor_optimizer, critic_optimizer):
@@ -440,12 +539,10 @@ if __name__ == "__main__":
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
             if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
-                final_obs = to_tensor(infos["final_obs"])
-                # a finished copy's `alive` info already describes its next episode; the contract gives a dead
-                # agent an all-zero observation, so that tells who was still alive at the time limit
-                final_alive = (final_obs != 0).any(-1).float()
+                # a finished copy's `alive` info already describes its next episode; `final_alive` is its last step's
+                final_alive = to_tensor(infos["final_alive"])
                 with torch.no_grad():
-                    final_values = agents.get_value(final_obs)
+                    final_values = agents.get_value(to_tensor(infos["final_obs"]))
                 rewards[step] += args.gamma * final_values * truncated * (1 - terminated) * final_alive
             next_obs = to_tensor(next_obs_np)
             next_mask, next_alive = to_tensor(infos["action_mask"], torch.bool), to_tensor(infos["alive"])
@@ -568,7 +665,7 @@ if __name__ == "__main__":
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             writer.add_scalar("eval/win_rate", eval_win_rate, global_step)
             writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
-        sps = int(global_step / (time.time() - start_time))
+        sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
@@ -589,20 +686,37 @@ if __name__ == "__main__":
                 flush=True,
             )
 
+        if args.save_model and (iteration % args.save_interval == 0 or iteration == args.num_iterations):
+            save_checkpoint(
+                model_path,
+                {
+                    "script": os.path.basename(__file__),
+                    "script_path": os.path.abspath(__file__),
+                    "args": vars(args),
+                    "run_name": run_name,
+                    "wandb_id": wandb.run.id if args.track else None,
+                    "iteration": iteration,
+                    "global_step": global_step,
+                    "agents": agents.state_dict(),
+                    "actor_optimizer": actor_optimizer.state_dict(),
+                    "critic_optimizer": critic_optimizer.state_dict(),
+                    "beta1": beta1,
+                    "beta2": beta2,
+                    "envs": env_state(envs),
+                    "eval_envs": env_state(eval_envs),
+                    "next_obs": next_obs,
+                    "next_mask": next_mask,
+                    "next_alive": next_alive,
+                    "next_done": next_done,
+                    "rng": {
+                        "python": random.getstate(),
+                        "numpy": np.random.get_state(),
+                        "torch": torch.get_rng_state(),
+                    },
+                },
+            )
+
     if args.save_model:
-        model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
-        checkpoint = {
-            "agents": agents.state_dict(),
-            "actor_optimizer": actor_optimizer.state_dict(),
-            "critic_optimizer": critic_optimizer.state_dict(),
-            "beta1": beta1,
-            "beta2": beta2,
-            "args": vars(args),
-            "global_step": global_step,
-        }
-        with tempfile.NamedTemporaryFile(dir=os.path.dirname(model_path), delete=False) as tmp:
-            torch.save(checkpoint, tmp)  # write then rename, so a kill never leaves a torn file
-        os.replace(tmp.name, model_path)
         print(f"model saved to {model_path}")
 
     print(

@@ -156,7 +156,7 @@ def test_same_seed_gives_identical_scalars_and_another_seed_differs(runs):
 
 # each also goes through check_args in-process below; here, that the scripts stop before creating anything
 BAD_ARGUMENTS = [
-    ("ippo_smac", ["--backend", "smax", "--map-name", "MMM2"], "--map-name 'MMM2' needs medivacs, which SMAX lacks"),
+    ("ippo_smac", ["--backend", "smax", "--map-name", "MMM2"], "--map-name 'MMM2' with --backend smax: map 'MMM2' is"),
     ("dpo_smac", ["--d-target", "0"], "--d-target must be > 0, got 0.0"),
 ]
 
@@ -200,12 +200,15 @@ def test_check_args_names_the_bad_value(script, changes, message):
 @needs_jaxmarl
 def test_check_args_maps_and_backends():
     module = load_script("dpo_smac")
-    with pytest.raises(ValueError, match=re.escape("--map-name 'MMM2' needs medivacs")) as error:
+    # the scripts call the env's own check (envs/smac.py check_map), naming the flags in front of its message
+    with pytest.raises(
+        ValueError, match=re.escape("--map-name 'MMM2' with --backend smax: map 'MMM2' is not")
+    ) as error:
         module.check_args(module.Args(map_name="MMM2", backend="smax"))
-    assert "2s3z" in str(error.value) and "3s5z" in str(error.value)  # the valid maps are listed
-    with pytest.raises(ValueError, match=re.escape("--map-name 'corridor' is not a SMAX map; valid: ")):
+    assert "SMAX has no medivacs" in str(error.value) and "'3s5z'" in str(error.value)  # the valid maps are listed
+    with pytest.raises(ValueError, match=re.escape("--backend smax: SMAX has no map 'corridor'; valid SMAX maps: [")):
         module.check_args(module.Args(map_name="corridor", backend="smax"))
-    with pytest.raises(ValueError, match=re.escape("--map-name '2s3zz' is not a SMAX map; valid: ")):
+    with pytest.raises(ValueError, match=re.escape("--backend auto: SMAX has no map '2s3zz'; valid SMAX maps: [")):
         module.check_args(module.Args(map_name="2s3zz"))  # auto: no StarCraft II here, so SMAX's maps apply
     assert module.check_args(module.Args(map_name="8m", backend="smax")) == "smax"
 
@@ -213,7 +216,7 @@ def test_check_args_maps_and_backends():
 def test_check_args_sc2_without_starcraft(monkeypatch, tmp_path):
     monkeypatch.setenv("SC2PATH", str(tmp_path))  # an empty folder: no StarCraft II there
     module = load_script("ippo_smac")
-    with pytest.raises(ValueError, match=re.escape("--backend sc2 cannot run --map-name '3s5z': StarCraft II was not")):
+    with pytest.raises(ValueError, match=r"--map-name '3s5z' with --backend sc2: the sc2 backend .* cannot run here"):
         module.check_args(module.Args(backend="sc2"))
 
 

@@ -1,0 +1,191 @@
+"""--resume of the SMAC scripts reproduces the uninterrupted run, foreign or diverged checkpoints are refused, and
+`python -m cleandpo.evaluate` plays a real SMAX checkpoint with legal actions and reports its win rate.
+
+All runs use one SMAX configuration (2s3z, 4 copies, 20-step episodes), started a few at a time and sharing a JAX
+persistent compilation cache, so that compilation is paid about once per batch of runs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scripts_support import ALGOS, load_script, scalars
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL (SMAX) is not installed")
+
+# 100 joint steps an iteration; the checkpoint after iteration 2 falls at step 50 of each copy: mid-episode (limit 20),
+# with the evaluation env (as many copies, so no extra compilation) saved right after a greedy evaluation
+RUN = ["--map-name", "2s3z", "--backend", "smax", "--num-envs", "4", "--num-steps", "25", "--episode-limit", "20"]
+RUN += ["--update-epochs", "2", "--eval-episodes", "4", "--eval-interval", "1", "--save-model", "--save-interval", "2"]
+WALL_CLOCK_TAGS = {"charts/SPS", "perf/rollout_seconds", "perf/env_seconds", "perf/update_seconds"}
+WALL_CLOCK_TAGS |= {"perf/eval_seconds"}
+
+
+def start(args: list[str], cwd: Path, cache: Path) -> subprocess.Popen:
+    """A script (`algos/<name>.py ...`) or module (`-m ...`) run as a user would, sharing the JAX cache."""
+    command = (
+        [sys.executable, "-m", *args[1:]] if args[0] == "-m" else [sys.executable, str(ALGOS / args[0]), *args[1:]]
+    )
+    environment = {**os.environ, "WANDB_MODE": "disabled", "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    return subprocess.Popen(
+        command, cwd=cwd, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
+    stdout, stderr = process.communicate(timeout=300)
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
+def run_all(plans: dict[str, tuple[list[str], Path]], cache: Path) -> dict[str, subprocess.CompletedProcess]:
+    started = {name: start(args, cwd, cache) for name, (args, cwd) in plans.items()}
+    return {name: finish(process) for name, process in started.items()}
+
+
+def learned(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """The logged scalars that do not depend on the wall clock."""
+    return {tag: values for tag, values in scalars(run_dir).items() if tag not in WALL_CLOCK_TAGS}
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("jax_cache")
+
+
+def resume_runs(script: str, tmp_path_factory, cache: Path, follow_ups: dict | None = None) -> dict:
+    """A 2-iteration run resumed to 3 and an uninterrupted 3-iteration run (`follow_ups` run beside the last two).
+
+    The short run goes first, alone, and fills the JAX cache; everything after it starts from compiled functions.
+    """
+    whole, split = tmp_path_factory.mktemp(f"{script}_whole"), tmp_path_factory.mktemp(f"{script}_split")
+    results = run_all({"split": ([f"{script}.py", *RUN, "--total-timesteps", "200"], split)}, cache)
+    assert results["split"].returncode == 0, results["split"].stderr[-3000:]
+    (checkpoint,) = split.glob("runs/*/*.cleandpo_model")
+    kept = tmp_path_factory.mktemp(f"{script}_kept") / checkpoint.name  # the resumed run overwrites the original
+    kept.write_bytes(checkpoint.read_bytes())
+    plans = {
+        "whole": ([f"{script}.py", *RUN, "--total-timesteps", "300"], whole),
+        "resume": ([f"{script}.py", "--resume", str(checkpoint), "--total-timesteps", "300"], split),
+    }
+    for name, (args, cwd) in (follow_ups or {}).items():
+        plans[name] = ([arg.replace("{checkpoint}", str(kept)) for arg in args], cwd)
+    results.update(run_all(plans, cache))
+    assert results["whole"].returncode == 0, results["whole"].stderr[-3000:]
+    return {"whole": whole, "split": split, "checkpoint": checkpoint, "kept": kept, "results": results}
+
+
+@pytest.fixture(scope="module")
+def dpo_runs(tmp_path_factory, cache) -> dict:
+    """dpo_smac's runs, plus beside its resume: cleandpo.evaluate playing its checkpoint."""
+    elsewhere = tmp_path_factory.mktemp("evaluate")
+    follow_ups = {"evaluate": (["-m", "cleandpo.evaluate", "{checkpoint}", "--episodes", "6"], elsewhere)}
+    return resume_runs("dpo_smac", tmp_path_factory, cache, follow_ups)
+
+
+@pytest.fixture(scope="module")
+def ippo_runs(tmp_path_factory, cache) -> dict:
+    return resume_runs("ippo_smac", tmp_path_factory, cache)
+
+
+def check_resume(script: str, runs: dict) -> None:
+    saved = torch.load(runs["kept"], weights_only=False)
+    assert (saved["iteration"], saved["global_step"], saved["script"]) == (2, 200, f"{script}.py")
+    steps = saved["envs"]["env"]["smax_state"][".state.step"]
+    assert ((steps > 0) & (steps < 20)).all(), f"the checkpoint should fall mid-episode, at steps {steps}"
+    assert saved["eval_envs"] is not None
+    result = runs["results"]["resume"]
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at iteration 2, global_step 200" in result.stdout
+    whole, split = learned(runs["whole"]), learned(runs["split"])
+    assert [s for s, _ in whole["eval/win_rate"]] == [100, 200, 300]
+    assert split == whole
+    final = torch.load(runs["checkpoint"], weights_only=False)
+    assert (final["iteration"], final["global_step"]) == (3, 300)
+
+
+def test_dpo_resumed_run_logs_what_the_uninterrupted_run_logs(dpo_runs):
+    check_resume("dpo_smac", dpo_runs)
+
+
+@pytest.mark.slow
+def test_ippo_resumed_run_logs_what_the_uninterrupted_run_logs(ippo_runs):
+    check_resume("ippo_smac", ippo_runs)
+
+
+def test_a_checkpoint_of_the_other_script_is_refused(dpo_runs):
+    ippo = load_script("ippo_smac")
+    with pytest.raises(ValueError, match=re.escape("is a checkpoint of 'dpo_smac.py', not of 'ippo_smac.py'")):
+        ippo.load_checkpoint(str(dpo_runs["kept"]), ippo.Args())
+    other = dpo_runs["kept"].with_name("other.cleandpo_model")
+    torch.save({**torch.load(dpo_runs["kept"], weights_only=False), "script": "dpo_mpe.py"}, other)
+    dpo = load_script("dpo_smac")
+    with pytest.raises(ValueError, match=re.escape("is a checkpoint of 'dpo_mpe.py', not of 'dpo_smac.py'")):
+        dpo.load_checkpoint(str(other), dpo.Args())
+
+
+def test_load_checkpoint_refuses_unreadable_and_diverged_checkpoints(dpo_runs, tmp_path):
+    module = load_script("dpo_smac")
+    garbage = tmp_path / "garbage.cleandpo_model"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="is not a readable checkpoint"):
+        module.load_checkpoint(str(garbage), module.Args())
+    checkpoint = torch.load(dpo_runs["kept"], weights_only=False)
+    agents = dict(checkpoint["agents"])
+    name = next(iter(agents))
+    agents[name] = agents[name].clone()
+    agents[name].view(-1)[0] = float("nan")
+    diverged = tmp_path / "diverged.cleandpo_model"
+    torch.save({**checkpoint, "agents": agents}, diverged)
+    with pytest.raises(ValueError, match=re.escape(f"holds non-finite values in agents.{name}")):
+        module.load_checkpoint(str(diverged), module.Args())
+    args = module.load_checkpoint(str(dpo_runs["kept"]), module.Args(total_timesteps=800))[1]
+    assert (args.total_timesteps, args.map_name, args.num_envs) == (800, "2s3z", 4)  # the run's own arguments
+
+
+def test_evaluate_cli_reports_the_win_rate_of_a_smax_checkpoint(dpo_runs):
+    result = dpo_runs["results"]["evaluate"]
+    assert result.returncode == 0, result.stderr[-3000:]  # the env raises on any action its mask forbids
+    assert re.search(r"^6 greedy episodes at global_step 200: mean team return ", result.stdout, re.M), result.stdout
+    win_rate = float(re.search(r"^win_rate: (\d\.\d{3})$", result.stdout, re.M).group(1))
+    assert 0.0 <= win_rate <= 1.0
+
+
+def test_evaluation_policy_keeps_to_the_action_mask(dpo_runs, cache):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(cache))  # the runs' compiled SMAX functions, where unused yet
+    try:
+        check_policy_masks(dpo_runs["kept"])
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def check_policy_masks(path: Path) -> None:
+    module = load_script("dpo_smac")
+    checkpoint = torch.load(path, weights_only=False)
+    envs = module.make_env(module.Args(**checkpoint["args"]))  # no num_envs: what cleandpo.evaluate calls
+    assert envs.num_envs == 4
+    act = module.evaluation_policy(checkpoint, envs, torch.device("cpu"))
+    obs, infos = envs.reset(seed=3)
+    rng = np.random.default_rng(0)
+    n_actions = envs.single_action_spaces["agent_0"].n
+    # one legal action per agent and copy, chosen at random: whatever the network prefers, it must play that one
+    only = {a: rng.integers(n_actions, size=envs.num_envs) for a in envs.agents}
+    forced = {"action_mask": {a: np.eye(n_actions, dtype=bool)[only[a]] for a in envs.agents}}
+    for greedy in (True, False):
+        actions = act(obs, forced, greedy)
+        for agent in envs.agents:
+            np.testing.assert_array_equal(actions[agent], only[agent])
+    free = act(obs, infos, True)
+    for agent in envs.agents:
+        assert infos["action_mask"][agent][np.arange(envs.num_envs), free[agent]].all()
+    envs.close()
