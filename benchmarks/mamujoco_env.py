@@ -2,18 +2,22 @@
 
 Single copy: raw ``gymnasium.make("HalfCheetah-v5")``, ours (HalfCheetah 3x2 and 2x3, obsk 2) and Gymnasium-Robotics'
 ``mamujoco_v1`` (2x3, obsk 2: it has no 3x2), each stepped in a Python loop with uniformly random actions drawn
-beforehand (so the figures measure the environments, not the sampling) and reset when an episode ends. Many copies:
-8 copies of ours (3x2, obsk 2) through `cleandpo.vector.VectorEnv` over `LoopedParallelEnv` and over
-`SubprocessBatchedEnv` with 2 workers. A joint step is one step of all agents of one copy. The measurements alternate
-over a few rounds and the median is reported, since the machine may be shared.
+beforehand (so the figures measure the environments, not the sampling) and reset when an episode ends. Every env
+steps through the same pool of v5 actions (ours and mamujoco_v1 get it split into the agents' parts), so raw and ours
+follow the same trajectories and do the same physics. Many copies: 8 copies of ours (3x2, obsk 2) through
+`cleandpo.vector.VectorEnv` over `LoopedParallelEnv` and over `SubprocessBatchedEnv` with 2 workers. A joint step is
+one step of all agents of one copy. The measurements alternate over rounds (in reverse order every other round); each
+round's rate is divided by the raw env's rate of the same round and the median of those ratios is reported, since on
+a shared machine the load drifts between rounds.
 
-    python benchmarks/mamujoco_env.py [--seconds 2] [--rounds 5] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
+    python benchmarks/mamujoco_env.py [--seconds 1] [--rounds 10] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -44,12 +48,15 @@ def timed(step: Callable[[int], None], seconds: float) -> tuple[float, float]:
     return steps / elapsed, steps / (time.process_time() - cpu_start)
 
 
+def action_pool(space: gymnasium.spaces.Box) -> np.ndarray:
+    """The v5 actions every env of a scenario steps through (float32, as a policy's sampled actions would be)."""
+    return np.random.default_rng(0).uniform(-1, 1, (POOL, *space.shape)).clip(space.low, space.high).astype(np.float32)
+
+
 def raw_gymnasium(seconds: float, scenario: str = "HalfCheetah") -> tuple[float, float]:
     env = gymnasium.make(f"{scenario}-v5")
     env.reset(seed=0)
-    space = env.action_space
-    actions = np.random.default_rng(0).uniform(-1, 1, (POOL, *space.shape)).clip(space.low, space.high)
-    actions = actions.astype(np.float32)
+    actions = action_pool(env.action_space)
 
     def step(i: int) -> None:
         _, _, terminated, truncated, _ = env.step(actions[i])
@@ -59,15 +66,17 @@ def raw_gymnasium(seconds: float, scenario: str = "HalfCheetah") -> tuple[float,
     return timed(step, seconds)
 
 
-def parallel_env_loop(env, seconds: float) -> tuple[float, float]:
-    """A PettingZoo ParallelEnv (ours or mamujoco_v1) stepped with pre-drawn per-agent actions."""
+def parallel_env_loop(env, seconds: float, scenario: str = "HalfCheetah") -> tuple[float, float]:
+    """A PettingZoo ParallelEnv (ours or mamujoco_v1) stepped with the v5 action pool split into the agents' parts.
+
+    Split in agent order: for our contiguous partitions (all of HalfCheetah's) that is the raw env's very action.
+    """
     env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    shapes = {a: env.action_space(a).shape for a in env.possible_agents}
-    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    pool = action_pool(gymnasium.make(f"{scenario}-v5").action_space)
+    sizes = [env.action_space(a).shape[0] for a in env.possible_agents]
+    bounds = np.cumsum(sizes)[:-1]
     actions = [
-        {a: rng.uniform(-1, 1, s).clip(spaces[a].low, spaces[a].high).astype(np.float32) for a, s in shapes.items()}
-        for _ in range(POOL)
+        {a: part.copy() for a, part in zip(env.possible_agents, np.split(row, bounds), strict=True)} for row in pool
     ]
 
     def step(i: int) -> None:
@@ -92,8 +101,8 @@ def vector_loop(batched, seconds: float) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=2.0, help="time per measurement")
-    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds; the median is reported")
+    parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
+    parser.add_argument("--rounds", type=int, default=10, help="alternating rounds; the median is reported")
     parser.add_argument("--copies", type=int, default=8, help="copies for the Looped / Subprocess comparison")
     parser.add_argument("--workers", type=int, default=2, help="worker processes of SubprocessBatchedEnv")
     parser.add_argument(
@@ -133,33 +142,44 @@ def main() -> None:
         scenario, _, agent_conf = task.partition(":")
         env = mamujoco.parallel_env(scenario, agent_conf, 2)  # raises a ValueError naming the choices if unknown
         single[f"gymnasium {scenario}-v5 (raw)"] = functools.partial(raw_gymnasium, args.seconds, scenario)
-        single[f"cleandpo {scenario} {agent_conf} obsk 2"] = functools.partial(parallel_env_loop, env, args.seconds)
+        single[f"cleandpo {scenario} {agent_conf} obsk 2"] = functools.partial(
+            parallel_env_loop, env, args.seconds, scenario
+        )
     results: dict[str, list[tuple[float, float]]] = {name: [] for name in (*single, *vector)}
+    load_before = os.getloadavg()[0]
     try:
-        for _ in range(args.rounds):
-            for name, measure in (*single.items(), *vector.items()):
+        for round_ in range(args.rounds):
+            measures = [*single.items(), *vector.items()]
+            for name, measure in measures if round_ % 2 == 0 else measures[::-1]:
                 results[name].append(measure())
     finally:
         subprocess.close()
     wall = {name: float(np.median([w for w, _ in values])) for name, values in results.items()}
     cpu = {name: float(np.median([c for _, c in values])) for name, values in results.items()}
 
-    print(f"Random actions; joint steps/s, median of {args.rounds} rounds of {args.seconds} s")
+    def ratio(name: str, base: str, column: int) -> float:
+        """Median over rounds of this round's rate over the base env's rate in the same round."""
+        return float(np.median([a[column] / b[column] for a, b in zip(results[name], results[base], strict=True)]))
+
+    print(
+        f"Random actions; joint steps/s, medians of {args.rounds} rounds of {args.seconds} s; "
+        f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after, on {os.cpu_count()} CPUs"
+    )
     print(f"{'env':<34}{'wall steps/s':>14}{'vs raw':>8}{'vs v1':>7}{'CPU steps/s':>14}{'vs raw':>8}{'vs v1':>7}")
     raw, ref = "gymnasium HalfCheetah-v5 (raw)", "mamujoco_v1 2x3 obsk 2"
     for name in single:
         if "(raw)" in name:  # the rows below compare with this raw env; mamujoco_v1 only runs HalfCheetah
             raw, ref = name, (ref if name.startswith("gymnasium HalfCheetah") else None)
-        wall_v1 = f"{wall[name] / wall[ref]:>7.2f}" if ref else f"{'-':>7}"
-        cpu_v1 = f"{cpu[name] / cpu[ref]:>7.2f}" if ref else f"{'-':>7}"
+        wall_v1 = f"{ratio(name, ref, 0):>7.2f}" if ref else f"{'-':>7}"
+        cpu_v1 = f"{ratio(name, ref, 1):>7.2f}" if ref else f"{'-':>7}"
         print(
-            f"{name:<34}{wall[name]:>14,.0f}{wall[name] / wall[raw]:>8.3f}{wall_v1}"
-            f"{cpu[name]:>14,.0f}{cpu[name] / cpu[raw]:>8.3f}{cpu_v1}"
+            f"{name:<34}{wall[name]:>14,.0f}{ratio(name, raw, 0):>8.3f}{wall_v1}"
+            f"{cpu[name]:>14,.0f}{ratio(name, raw, 1):>8.3f}{cpu_v1}"
         )
     first = next(iter(vector))
     print(f"\n{'HalfCheetah 3x2 obsk 2 through VectorEnv':<56}{'wall steps/s':>14}{'vs looped':>11}")
     for name in vector:
-        print(f"{name:<56}{wall[name]:>14,.0f}{wall[name] / wall[first]:>11.2f}")
+        print(f"{name:<56}{wall[name]:>14,.0f}{ratio(name, first, 0):>11.2f}")
 
 
 if __name__ == "__main__":

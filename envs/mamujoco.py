@@ -147,7 +147,8 @@ class MaMuJoCoEnv(ParallelEnv):
             ids = [joint_info[joint][0] for joint in joints]
             self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
             self._action_shapes.append((len(ids),))
-        self._action_signature = [(shape, "f") for shape in self._action_shapes]
+        self._action_checks = list(zip(self.possible_agents, self._action_shapes, strict=True))
+        self._all_false = dict.fromkeys(self.possible_agents, False)
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
@@ -161,6 +162,9 @@ class MaMuJoCoEnv(ParallelEnv):
             shape = (len(self._labels[agent]),)
             self._observation_spaces[agent] = gymnasium.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
         self._state: np.ndarray | None = None
+        self._time_limit, self._pass_through = _wrapper_roles(self.gym_env)
+        self._v5_step = self.gym_env.unwrapped.step
+        self._direct = False  # whether `step` may call the v5 env itself (see `_can_step_directly`)
 
     # --- construction of the observation gather -------------------------------------------------------------------
 
@@ -262,19 +266,44 @@ class MaMuJoCoEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
-        state, reward, terminated, truncated, info = self.gym_env.step(self.global_action(actions))
+        action = self.global_action(actions)
+        if self._direct:
+            # Gymnasium's wrappers here only pass the step through, but for the TimeLimit's count, kept here exactly
+            # as TimeLimit.step keeps it; this saves their per-step calls (about 4% of a HalfCheetah step)
+            state, reward, terminated, truncated, info = self._v5_step(action)
+            limit = self._time_limit
+            limit._elapsed_steps += 1
+            if limit._elapsed_steps >= limit._max_episode_steps:
+                truncated = True
+        else:
+            state, reward, terminated, truncated, info = self.gym_env.step(action)
+            self._direct = self._can_step_directly()
         self._state = state
-        agents = self.agents
+        agents = self.agents  # every agent is live until the episode ends, so these are possible_agents
+        reward = float(reward)
         if terminated or truncated:
             self.agents = []
-        reward, terminated, truncated = float(reward), bool(terminated), bool(truncated)
+            terminations = dict.fromkeys(agents, bool(terminated))
+            truncations = dict.fromkeys(agents, bool(truncated))
+        else:
+            terminations, truncations = self._all_false.copy(), self._all_false.copy()
         return (
             self._observe(state),
             dict.fromkeys(agents, reward),
-            dict.fromkeys(agents, terminated),
-            dict.fromkeys(agents, truncated),
+            terminations,
+            truncations,
             dict.fromkeys(agents, info),
         )
+
+    def _can_step_directly(self) -> bool:
+        """True when every wrapper around the v5 env is one that, from now on, only passes steps through.
+
+        Gymnasium's PassiveEnvChecker checks the first step only, OrderEnforcing only whether reset was called (it
+        was, since agents are live), and TimeLimit counts steps; any other wrapper keeps the wrapped path.
+        """
+        if self._time_limit is None or self._pass_through is None:
+            return False
+        return all(getattr(w, "checked_step", True) and getattr(w, "_has_reset", True) for w in self._pass_through)
 
     def global_action(self, actions: dict[str, Any]) -> np.ndarray:
         """The v5 action (float64, actuator order, clipped to the bounds) that the agents' local actions make up.
@@ -282,8 +311,13 @@ class MaMuJoCoEnv(ParallelEnv):
         Raises ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries.
         """
         try:  # the common case in few numpy calls; anything unusual takes the checking path below
-            parts = [actions[agent] for agent in self.possible_agents]
-            if len(actions) != len(parts) or [(p.shape, p.dtype.kind) for p in parts] != self._action_signature:
+            parts = []
+            for agent, shape in self._action_checks:
+                part = actions[agent]
+                if part.shape != shape or part.dtype.kind != "f":
+                    raise _Unusual
+                parts.append(part)
+            if len(actions) != len(parts):
                 raise _Unusual
             flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
             # NaN and inf propagate through one dot product (beyond 1e154 it overflows: the checking path decides)
@@ -293,8 +327,7 @@ class MaMuJoCoEnv(ParallelEnv):
             flat = self._checked_action(actions)
         if self._to_actuator is not None:
             flat = flat[self._to_actuator]
-        np.maximum(flat, self._low, out=flat)  # flat is a fresh array here, so it is clipped in place
-        return np.minimum(flat, self._high, out=flat)
+        return flat.clip(self._low, self._high, out=flat)  # flat is a fresh array here, so it is clipped in place
 
     def _checked_action(self, actions: dict[str, Any]) -> np.ndarray:
         """Validate every agent's action with a message naming the problem; return them concatenated."""
@@ -407,6 +440,7 @@ class MaMuJoCoEnv(ParallelEnv):
         unwrapped._np_random_seed = state["np_random_seed"]
         self.agents = list(state["agents"])
         self._state = None if state["state"] is None else np.array(state["state"])
+        self._direct = self._can_step_directly()
 
     def render(self) -> np.ndarray | None:
         return self.gym_env.render()
@@ -517,6 +551,20 @@ def _get_mujoco_state(model: mujoco.MjModel, data: mujoco.MjData, bit: int) -> n
     values = np.empty(mujoco.mj_stateSize(model, bit), dtype=np.float64)
     mujoco.mj_getState(model, data, values, bit)
     return values
+
+
+def _wrapper_roles(env: gymnasium.Env) -> tuple[Any, list[gymnasium.Wrapper] | None]:
+    """The TimeLimit around the v5 env and the other wrappers, if all are ones `step` may pass by (else None)."""
+    time_limit, others = None, []
+    while isinstance(env, gymnasium.Wrapper):
+        if type(env) is gymnasium.wrappers.TimeLimit and time_limit is None:
+            time_limit = env
+        elif type(env) in (gymnasium.wrappers.OrderEnforcing, gymnasium.wrappers.PassiveEnvChecker):
+            others.append(env)
+        else:
+            return time_limit, None
+        env = env.env
+    return time_limit, others
 
 
 def _wrapper_attribute(env: gymnasium.Env, name: str) -> Any:

@@ -333,6 +333,29 @@ def test_truncation_after_1000_steps_and_max_episode_steps():
     assert [short.step(zero)[3]["agent_2"] for _ in range(5)] == [False] * 4 + [True]
 
 
+@pytest.mark.parametrize(("scenario", "agent_conf"), [("HalfCheetah", "3x2"), ("Hopper", "3x1")])
+def test_stepping_past_gymnasiums_wrappers_changes_nothing(scenario, agent_conf, monkeypatch):
+    """After the first step, `step` calls the v5 env itself and keeps the time limit; the wrapped path must agree."""
+    fast = mamujoco.parallel_env(scenario, agent_conf, 1, max_episode_steps=7)
+    wrapped = mamujoco.parallel_env(scenario, agent_conf, 1, max_episode_steps=7)
+    monkeypatch.setattr(wrapped, "_can_step_directly", lambda: False)
+    rng = np.random.default_rng(0)
+    fast.reset(seed=1), wrapped.reset(seed=1)
+    ends = 0
+    for t in range(40):
+        actions = {a: rng.uniform(-1.2, 1.2, fast.action_space(a).shape) for a in fast.possible_agents}
+        out_fast, out_wrapped = fast.step(actions), wrapped.step(actions)
+        for got, expected in zip(out_fast, out_wrapped, strict=True):
+            assert got.keys() == expected.keys()
+            for agent in got:
+                np.testing.assert_equal(got[agent], expected[agent], err_msg=f"step {t}")
+        assert fast.gym_env._elapsed_steps == wrapped.gym_env._elapsed_steps
+        if not fast.agents:
+            ends += 1
+            fast.reset(), wrapped.reset()
+    assert fast._direct and not wrapped._direct and ends >= 5
+
+
 def test_observation_dimensions_published_at_obsk_2():
     """The sizes mamujoco_v1 documents (REFERENCE.md section 5), independent of our code."""
     expected = {
