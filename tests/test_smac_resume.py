@@ -1,8 +1,9 @@
-"""--resume of the SMAC scripts reproduces the uninterrupted run, foreign or diverged checkpoints are refused, and
-`python -m cleandpo.evaluate` plays a real SMAX checkpoint with legal actions and reports its win rate.
+"""--resume of the SMAC scripts reproduces the uninterrupted run on SMAX, foreign or diverged checkpoints are refused,
+`cleandpo.evaluate` plays a real SMAX checkpoint with legal actions and reports its win rate, and on sc2 (the scripted
+stand-in of tests/test_smac.py) a checkpoint without env state resumes with new episodes.
 
-All runs use one SMAX configuration (2s3z, 4 copies, 20-step episodes), started a few at a time and sharing a JAX
-persistent compilation cache, so that compilation is paid about once per batch of runs.
+All SMAX runs use one configuration (2s3z, 4 copies, 20-step episodes) and share a JAX persistent compilation cache:
+the first run compiles, later runs (and this process) load the compiled functions.
 """
 
 from __future__ import annotations
@@ -12,14 +13,15 @@ import os
 import re
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from scripts_support import ALGOS, load_script, scalars
+from scripts_support import ALGOS, load_script, run_script, scalars
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL (SMAX) is not installed")
+needs_jaxmarl = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL is not installed")
 
 # 100 joint steps an iteration; the checkpoint after iteration 2 falls at step 50 of each copy: mid-episode (limit 20),
 # with the evaluation env (as many copies, so no extra compilation) saved right after a greedy evaluation
@@ -30,10 +32,8 @@ WALL_CLOCK_TAGS |= {"perf/eval_seconds"}
 
 
 def start(args: list[str], cwd: Path, cache: Path) -> subprocess.Popen:
-    """A script (`algos/<name>.py ...`) or module (`-m ...`) run as a user would, sharing the JAX cache."""
-    command = (
-        [sys.executable, "-m", *args[1:]] if args[0] == "-m" else [sys.executable, str(ALGOS / args[0]), *args[1:]]
-    )
+    """A script (`algos/<name>.py ...`) run as a user would, sharing the JAX cache."""
+    command = [sys.executable, str(ALGOS / args[0]), *args[1:]]
     environment = {**os.environ, "WANDB_MODE": "disabled", "JAX_COMPILATION_CACHE_DIR": str(cache)}
     return subprocess.Popen(
         command, cwd=cwd, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -60,8 +60,8 @@ def cache(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("jax_cache")
 
 
-def resume_runs(script: str, tmp_path_factory, cache: Path, follow_ups: dict | None = None) -> dict:
-    """A 2-iteration run resumed to 3 and an uninterrupted 3-iteration run (`follow_ups` run beside the last two).
+def resume_runs(script: str, tmp_path_factory, cache: Path) -> dict:
+    """A 2-iteration run resumed to 3, and an uninterrupted 3-iteration run beside the resumed one.
 
     The short run goes first, alone, and fills the JAX cache; everything after it starts from compiled functions.
     """
@@ -75,8 +75,6 @@ def resume_runs(script: str, tmp_path_factory, cache: Path, follow_ups: dict | N
         "whole": ([f"{script}.py", *RUN, "--total-timesteps", "300"], whole),
         "resume": ([f"{script}.py", "--resume", str(checkpoint), "--total-timesteps", "300"], split),
     }
-    for name, (args, cwd) in (follow_ups or {}).items():
-        plans[name] = ([arg.replace("{checkpoint}", str(kept)) for arg in args], cwd)
     results.update(run_all(plans, cache))
     assert results["whole"].returncode == 0, results["whole"].stderr[-3000:]
     return {"whole": whole, "split": split, "checkpoint": checkpoint, "kept": kept, "results": results}
@@ -84,10 +82,18 @@ def resume_runs(script: str, tmp_path_factory, cache: Path, follow_ups: dict | N
 
 @pytest.fixture(scope="module")
 def dpo_runs(tmp_path_factory, cache) -> dict:
-    """dpo_smac's runs, plus beside its resume: cleandpo.evaluate playing its checkpoint."""
-    elsewhere = tmp_path_factory.mktemp("evaluate")
-    follow_ups = {"evaluate": (["-m", "cleandpo.evaluate", "{checkpoint}", "--episodes", "6"], elsewhere)}
-    return resume_runs("dpo_smac", tmp_path_factory, cache, follow_ups)
+    return resume_runs("dpo_smac", tmp_path_factory, cache)
+
+
+@pytest.fixture(scope="module")
+def in_process_cache(cache):
+    """This process's JAX compiles go through the runs' cache (where none has run yet; JAX reads the option once)."""
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    yield
+    jax.config.update("jax_compilation_cache_dir", before)
 
 
 @pytest.fixture(scope="module")
@@ -111,15 +117,18 @@ def check_resume(script: str, runs: dict) -> None:
     assert (final["iteration"], final["global_step"]) == (3, 300)
 
 
+@needs_jaxmarl
 def test_dpo_resumed_run_logs_what_the_uninterrupted_run_logs(dpo_runs):
     check_resume("dpo_smac", dpo_runs)
 
 
+@needs_jaxmarl
 @pytest.mark.slow
 def test_ippo_resumed_run_logs_what_the_uninterrupted_run_logs(ippo_runs):
     check_resume("ippo_smac", ippo_runs)
 
 
+@needs_jaxmarl
 def test_a_checkpoint_of_the_other_script_is_refused(dpo_runs):
     ippo = load_script("ippo_smac")
     with pytest.raises(ValueError, match=re.escape("is a checkpoint of 'dpo_smac.py', not of 'ippo_smac.py'")):
@@ -131,6 +140,7 @@ def test_a_checkpoint_of_the_other_script_is_refused(dpo_runs):
         dpo.load_checkpoint(str(other), dpo.Args())
 
 
+@needs_jaxmarl
 def test_load_checkpoint_refuses_unreadable_and_diverged_checkpoints(dpo_runs, tmp_path):
     module = load_script("dpo_smac")
     garbage = tmp_path / "garbage.cleandpo_model"
@@ -150,26 +160,21 @@ def test_load_checkpoint_refuses_unreadable_and_diverged_checkpoints(dpo_runs, t
     assert (args.total_timesteps, args.map_name, args.num_envs) == (800, "2s3z", 4)  # the run's own arguments
 
 
-def test_evaluate_cli_reports_the_win_rate_of_a_smax_checkpoint(dpo_runs):
-    result = dpo_runs["results"]["evaluate"]
-    assert result.returncode == 0, result.stderr[-3000:]  # the env raises on any action its mask forbids
-    assert re.search(r"^6 greedy episodes at global_step 200: mean team return ", result.stdout, re.M), result.stdout
-    win_rate = float(re.search(r"^win_rate: (\d\.\d{3})$", result.stdout, re.M).group(1))
+@needs_jaxmarl
+def test_evaluate_cli_reports_the_win_rate_of_a_smax_checkpoint(dpo_runs, in_process_cache, capsys):
+    from cleandpo import evaluate
+
+    # `python -m cleandpo.evaluate` is `sys.exit(main())`; in this process it reuses the compiled SMAX functions
+    assert evaluate.main([str(dpo_runs["kept"]), "--episodes", "6"]) == 0  # the env raises on any forbidden action
+    stdout = capsys.readouterr().out
+    assert re.search(r"^6 greedy episodes at global_step 200: mean team return ", stdout, re.M), stdout
+    win_rate = float(re.search(r"^win_rate: (\d\.\d{3})$", stdout, re.M).group(1))
     assert 0.0 <= win_rate <= 1.0
 
 
-def test_evaluation_policy_keeps_to_the_action_mask(dpo_runs, cache):
-    import jax
-
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(cache))  # the runs' compiled SMAX functions, where unused yet
-    try:
-        check_policy_masks(dpo_runs["kept"])
-    finally:
-        jax.config.update("jax_compilation_cache_dir", before)
-
-
-def check_policy_masks(path: Path) -> None:
+@needs_jaxmarl
+def test_evaluation_policy_keeps_to_the_action_mask(dpo_runs, in_process_cache):
+    path = dpo_runs["kept"]
     module = load_script("dpo_smac")
     checkpoint = torch.load(path, weights_only=False)
     envs = module.make_env(module.Args(**checkpoint["args"]))  # no num_envs: what cleandpo.evaluate calls
@@ -189,3 +194,51 @@ def check_policy_masks(path: Path) -> None:
     for agent in envs.agents:
         assert infos["action_mask"][agent][np.arange(envs.num_envs), free[agent]].all()
     envs.close()
+
+
+# --- sc2: no game state to save; StarCraft II cannot run here, so SMAC's API is played by the scripted stand-in ----
+
+
+@pytest.fixture(scope="module")
+def fake_sc2(tmp_path_factory) -> dict[str, str]:
+    """Environment variables making `smac` the scripted StarCraft2Env of tests/test_smac.py, and SC2PATH look real."""
+    from test_smac import FAKE_STARCRAFT2
+
+    root = tmp_path_factory.mktemp("fake_sc2")
+    files = {
+        "StarCraftII/Versions/Base75689/SC2_x64": "",
+        "StarCraftII/Maps/SMAC_Maps/2s3z.SC2Map": "",
+        "site/smac/__init__.py": "",
+        "site/smac/env/__init__.py": "from smac.env.starcraft2 import StarCraft2Env, INSTANCES\n",
+        "site/smac/env/starcraft2.py": textwrap.dedent(FAKE_STARCRAFT2),
+    }
+    for relative, text in files.items():
+        (root / relative).parent.mkdir(parents=True, exist_ok=True)
+        (root / relative).write_text(text)
+    return {"SC2PATH": str(root / "StarCraftII"), "PYTHONPATH": str(root / "site")}
+
+
+def test_sc2_checkpoint_resumes_with_new_episodes_and_evaluates(fake_sc2, tmp_path):
+    sc2_run = ["--backend", "sc2", "--map-name", "2s3z", "--num-envs", "2", "--num-steps", "5", "--update-epochs", "1"]
+    sc2_run += ["--eval-episodes", "2", "--eval-interval", "1", "--save-model", "--total-timesteps", "20"]
+    result = run_script("dpo_smac", sc2_run, tmp_path, env=fake_sc2)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (path,) = tmp_path.glob("runs/sc2_2s3z__*/*.cleandpo_model")
+    checkpoint = torch.load(path, weights_only=False)
+    assert checkpoint["envs"] is None and checkpoint["eval_envs"] is None  # StarCraft II cannot save a game
+    assert checkpoint["args"]["backend_used"] == "sc2"
+
+    result = run_script("dpo_smac", ["--resume", str(path), "--total-timesteps", "30"], tmp_path, env=fake_sc2)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "saves no env state; the resumed run starts new episodes" in result.stdout
+    assert "at iteration 2, global_step 20" in result.stdout
+    logged = scalars(tmp_path)
+    assert [s for s, _ in logged["eval/win_rate"]] == [10, 20, 30]
+    assert torch.load(path, weights_only=False)["global_step"] == 30
+
+    environment = {**os.environ, **fake_sc2}
+    command = [sys.executable, "-m", "cleandpo.evaluate", str(path), "--episodes", "4", "--stochastic"]
+    result = subprocess.run(command, cwd=tmp_path, env=environment, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]  # the stand-in asserts on actions its mask forbids
+    assert re.search(r"^4 stochastic episodes at global_step 30: ", result.stdout, re.M), result.stdout
+    assert re.search(r"^win_rate: \d\.\d{3}$", result.stdout, re.M)
