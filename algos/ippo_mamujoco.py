@@ -13,7 +13,7 @@ from PIL import Image
 from torch.utils.tensorboard import SummaryWriter
 
 from cleandpo.envs import mamujoco
-from cleandpo.vector import LoopedParallelEnv, VectorEnv
+from cleandpo.vector import VectorEnv
 from cleandpo.workers import SubprocessBatchedEnv
 
 
@@ -163,26 +163,23 @@ def check_args(args: Args) -> None:
 
 
 def make_env(args: Args) -> VectorEnv:
-    env_fns = [
-        functools.partial(
-            mamujoco.parallel_env,
-            scenario=args.env_id,
-            agent_conf=args.agent_conf,
-            agent_obsk=args.agent_obsk,
-            observation_mode=args.observation_mode,
-            max_episode_steps=args.episode_length,
-            # only copy 0 is recorded, so only it pays for a renderer
-            **(
-                {"render_mode": "rgb_array", "width": args.video_size, "height": args.video_size}
-                if args.capture_video and i == 0
-                else {}
-            ),
-        )
-        for i in range(args.num_envs)
-    ]
+    task = {
+        "scenario": args.env_id,
+        "agent_conf": args.agent_conf,
+        "agent_obsk": args.agent_obsk,
+        "observation_mode": args.observation_mode,
+        "max_episode_steps": args.episode_length,
+    }
+    # only copy 0 is recorded, so only it pays for a renderer
+    video = {"render_mode": "rgb_array", "width": args.video_size, "height": args.video_size}
     if args.num_workers:
+        env_fns = [
+            functools.partial(mamujoco.parallel_env, **task, **(video if args.capture_video and i == 0 else {}))
+            for i in range(args.num_envs)
+        ]
         return VectorEnv(SubprocessBatchedEnv(env_fns, num_workers=args.num_workers))
-    return VectorEnv(LoopedParallelEnv(env_fns))
+    # in this process: all copies in one array-in, array-out loop (the same results as looping over parallel envs)
+    return VectorEnv(mamujoco.batched_env(args.num_envs, **task, **(video if args.capture_video else {})))
 
 
 class AgentLinear(nn.Module):

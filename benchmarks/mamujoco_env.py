@@ -5,10 +5,11 @@ Single copy: raw ``gymnasium.make("HalfCheetah-v5")``, ours (HalfCheetah 3x2 and
 beforehand (so the figures measure the environments, not the sampling) and reset when an episode ends. Every env
 steps through the same pool of v5 actions (ours and mamujoco_v1 get it split into the agents' parts), so raw and ours
 follow the same trajectories and do the same physics. Many copies: 8 copies of ours (3x2, obsk 2) through
-`cleandpo.vector.VectorEnv` over `LoopedParallelEnv` and over `SubprocessBatchedEnv` with 2 workers. A joint step is
-one step of all agents of one copy. The measurements alternate over rounds (in reverse order every other round); each
-round's rate is divided by the raw env's rate of the same round and the median of those ratios is reported, since on
-a shared machine the load drifts between rounds.
+`cleandpo.vector.VectorEnv` over `mamujoco.batched_env` (BatchedMaMuJoCo, what the training scripts use), over
+`LoopedParallelEnv` and over `SubprocessBatchedEnv` with 2 workers, against 8 raw v5 envs stepped in a loop. A joint
+step is one step of all agents of one copy. The measurements alternate over rounds (in reverse order every other
+round); each round's rate is divided by the raw env's rate of the same round and the median of those ratios is
+reported, since on a shared machine the load drifts between rounds.
 
     python benchmarks/mamujoco_env.py [--seconds 1] [--rounds 10] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
 """
@@ -64,6 +65,23 @@ def raw_gymnasium(seconds: float, scenario: str = "HalfCheetah") -> tuple[float,
             env.reset()
 
     return timed(step, seconds)
+
+
+def raw_copies(seconds: float, copies: int, scenario: str = "HalfCheetah") -> tuple[float, float]:
+    """`copies` raw v5 envs stepped one after another: the limit for any runner of that many copies in one process."""
+    envs = [gymnasium.make(f"{scenario}-v5") for _ in range(copies)]
+    for seed, env in enumerate(envs):
+        env.reset(seed=seed)
+    actions = action_pool(envs[0].action_space)
+
+    def step(i: int) -> None:
+        for j, env in enumerate(envs):
+            _, _, terminated, truncated, _ = env.step(actions[(i + j) % POOL])
+            if terminated or truncated:
+                env.reset()
+
+    wall, cpu = timed(step, seconds)
+    return wall * copies, cpu * copies
 
 
 def parallel_env_loop(env, seconds: float, scenario: str = "HalfCheetah") -> tuple[float, float]:
@@ -132,7 +150,10 @@ def main() -> None:
         "cleandpo 2x3 obsk 2": lambda: parallel_env_loop(ours_2x3, args.seconds),
         "mamujoco_v1 2x3 obsk 2": lambda: parallel_env_loop(ref_2x3, args.seconds),
     }
+    batched = mamujoco.batched_env(args.copies, "HalfCheetah", "3x2", 2)
     vector = {
+        f"raw gymnasium, {args.copies} copies in a loop": lambda: raw_copies(args.seconds, args.copies),
+        f"BatchedMaMuJoCo, {args.copies} copies": lambda: vector_loop(batched, args.seconds),
         f"LoopedParallelEnv, {args.copies} copies": lambda: vector_loop(looped, args.seconds),
         f"SubprocessBatchedEnv, {args.copies} copies, {args.workers} workers": lambda: vector_loop(
             subprocess, args.seconds
@@ -176,10 +197,14 @@ def main() -> None:
             f"{name:<34}{wall[name]:>14,.0f}{ratio(name, raw, 0):>8.3f}{wall_v1}"
             f"{cpu[name]:>14,.0f}{ratio(name, raw, 1):>8.3f}{cpu_v1}"
         )
-    first = next(iter(vector))
-    print(f"\n{'HalfCheetah 3x2 obsk 2 through VectorEnv':<56}{'wall steps/s':>14}{'vs looped':>11}")
+    raw_many = next(iter(vector))
+    header = f"{'wall steps/s':>14}{'vs raw':>8}{'CPU steps/s':>14}{'vs raw':>8}"
+    print(f"\n{'HalfCheetah 3x2 obsk 2 through VectorEnv':<56}{header}")
     for name in vector:
-        print(f"{name:<56}{wall[name]:>14,.0f}{ratio(name, first, 0):>11.2f}")
+        print(
+            f"{name:<56}{wall[name]:>14,.0f}{ratio(name, raw_many, 0):>8.3f}"
+            f"{cpu[name]:>14,.0f}{ratio(name, raw_many, 1):>8.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -208,8 +208,9 @@ def stack_agent_infos(
     for i in np.flatnonzero(valid):
         for agent in agents:
             for key, value in infos_per_env[i].get(agent, {}).items():
-                if np.isscalar(value) or isinstance(value, np.ndarray):
-                    samples.setdefault(key, (agent, np.asarray(value)))
+                if key not in samples and (np.isscalar(value) or isinstance(value, np.ndarray)):
+                    samples[key] = (agent, np.asarray(value))
+    no_info: dict = {}
     for key, (first_agent, sample) in samples.items():
         if key == "action_mask":
             stacked[key] = {}
@@ -217,11 +218,16 @@ def stack_agent_infos(
                 space = action_space(agent)
                 all_legal = np.ones(space.n if hasattr(space, "n") else sample.shape, dtype=sample.dtype)
                 stacked[key][agent] = np.stack(
-                    [np.asarray(info.get(agent, {}).get(key, all_legal)) for info in infos_per_env]
+                    [np.asarray(info.get(agent, no_info).get(key, all_legal)) for info in infos_per_env]
                 )
+        elif sample.ndim == 0:  # scalars (most infos): one array construction instead of a stack of 0-d arrays
+            fill = sample.dtype.type(0)
+            values = [info.get(first_agent, no_info).get(key, fill) for info in infos_per_env]
+            stacked[key] = np.array(values)  # numpy's promotion, as stacking the 0-d arrays would give
         else:
             fill = np.zeros_like(sample)
-            stacked[key] = np.stack([np.asarray(info.get(first_agent, {}).get(key, fill)) for info in infos_per_env])
+            values = [np.asarray(info.get(first_agent, no_info).get(key, fill)) for info in infos_per_env]
+            stacked[key] = np.stack(values)
     return stacked
 
 
@@ -260,23 +266,22 @@ class LoopedParallelEnv(BatchedEnv):
         return self._stack_obs(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
 
     def _step(self, actions):
-        rewards = {a: np.zeros(self.num_envs, dtype=np.float32) for a in self.possible_agents}
-        terms = {a: np.zeros(self.num_envs, dtype=bool) for a in self.possible_agents}
-        truncs = {a: np.zeros(self.num_envs, dtype=bool) for a in self.possible_agents}
-        infos_per_env = []
+        agents = self.possible_agents
+        per_copy_actions = [dict(zip(agents, row, strict=True)) for row in zip(*(actions[a] for a in agents))]
+        rewards_per_env, terms_per_env, truncs_per_env, infos_per_env = [], [], [], []
         for i, env in enumerate(self.envs):
-            obs, reward, term, trunc, info = env.step({a: actions[a][i] for a in self.possible_agents})
-            self._last_obs[i] = obs
-            for a in self.possible_agents:
-                rewards[a][i], terms[a][i], truncs[a][i] = reward[a], term[a], trunc[a]
+            self._last_obs[i], reward, term, trunc, info = env.step(per_copy_actions[i])
+            rewards_per_env.append(reward)
+            terms_per_env.append(term)
+            truncs_per_env.append(trunc)
             infos_per_env.append(info)
         everywhere = np.ones(self.num_envs, dtype=bool)
         return (
             self._stack_obs(),
-            rewards,
-            terms,
-            truncs,
-            stack_agent_infos(infos_per_env, everywhere, self.possible_agents, self.action_space),
+            {a: np.array([r[a] for r in rewards_per_env], dtype=np.float32) for a in agents},
+            {a: np.array([t[a] for t in terms_per_env], dtype=bool) for a in agents},
+            {a: np.array([t[a] for t in truncs_per_env], dtype=bool) for a in agents},
+            stack_agent_infos(infos_per_env, everywhere, agents, self.action_space),
         )
 
     def _stack_obs(self) -> AgentArrays:

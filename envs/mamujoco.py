@@ -29,6 +29,7 @@ from cleandpo.envs._mamujoco_partitions import (
     SCENARIOS,
     Scenario,
 )
+from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -257,16 +258,41 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         state, info = self.gym_env.reset(seed=seed, options=options)
+        self._after_reset(state)
+        return self._observe(state), dict.fromkeys(self.agents, info)
+
+    def _after_reset(self, state: np.ndarray) -> None:
         if self.observation_mode == "obsk" and self._source_names:
             self._bind_sources()  # in case the gymnasium env replaced its MjData
         self._state = state
         self.agents = list(self.possible_agents)
-        return self._observe(state), dict.fromkeys(self.agents, info)
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
-        action = self.global_action(actions)
+        agents = self.agents  # every agent is live until the episode ends, so these are possible_agents
+        state, reward, terminated, truncated, info = self.step_global(self.global_action(actions))
+        if terminated or truncated:
+            terminations = dict.fromkeys(agents, terminated)
+            truncations = dict.fromkeys(agents, truncated)
+        else:
+            terminations, truncations = self._all_false.copy(), self._all_false.copy()
+        return (
+            self._observe(state),
+            dict.fromkeys(agents, reward),
+            terminations,
+            truncations,
+            dict.fromkeys(agents, info),
+        )
+
+    def step_global(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """One step with the whole robot's v5 action as `global_action` makes it (float64, actuator order, within
+        the bounds; not checked again): the v5 observation, reward, termination, truncation and info.
+
+        `step` is this plus the per-agent dicts; `BatchedMaMuJoCo` calls it directly to skip them.
+        """
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
         if self._direct:
             # Gymnasium's wrappers here only pass the step through, but for the TimeLimit's count, kept here exactly
             # as TimeLimit.step keeps it; this saves their per-step calls (about 4% of a HalfCheetah step)
@@ -279,21 +305,10 @@ class MaMuJoCoEnv(ParallelEnv):
             state, reward, terminated, truncated, info = self.gym_env.step(action)
             self._direct = self._can_step_directly()
         self._state = state
-        agents = self.agents  # every agent is live until the episode ends, so these are possible_agents
-        reward = float(reward)
+        terminated, truncated = bool(terminated), bool(truncated)
         if terminated or truncated:
             self.agents = []
-            terminations = dict.fromkeys(agents, bool(terminated))
-            truncations = dict.fromkeys(agents, bool(truncated))
-        else:
-            terminations, truncations = self._all_false.copy(), self._all_false.copy()
-        return (
-            self._observe(state),
-            dict.fromkeys(agents, reward),
-            terminations,
-            truncations,
-            dict.fromkeys(agents, info),
-        )
+        return state, float(reward), terminated, truncated, info
 
     def _can_step_directly(self) -> bool:
         """True when every wrapper around the v5 env is one that, from now on, only passes steps through.
@@ -349,13 +364,17 @@ class MaMuJoCoEnv(ParallelEnv):
     def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
         if self.observation_mode == "full_state":
             return {agent: state.copy() for agent in self.possible_agents}
+        flat = self._gathered(state)
+        return {agent: flat[lo:hi] for agent, lo, hi in self._obs_slices}
+
+    def _gathered(self, state: np.ndarray) -> np.ndarray:
+        """Every agent's obsk observation, concatenated in agent order (`_obs_slices` cut it apart)."""
         if self._source_names:
             state = np.concatenate(self._sources)
             for start, stop, low, high in self._clips:
                 segment = state[start:stop]
                 np.clip(segment, low, high, out=segment)
-        flat = state[self._gather]
-        return {agent: flat[lo:hi] for agent, lo, hi in self._obs_slices}
+        return state[self._gather]
 
     def state(self) -> np.ndarray:
         """The v5 observation of the current step (the global state)."""
@@ -447,6 +466,130 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def close(self) -> None:
         self.gym_env.close()
+
+
+class BatchedMaMuJoCo(BatchedEnv):
+    """`num_envs` copies of one task stepped in one loop, with the agents' actions and observations as arrays.
+
+    What `VectorEnv(LoopedParallelEnv([MaMuJoCoEnv...]))` gives, bit for bit and with the same reset seeds (tested),
+    without building per-copy, per-agent dicts on the way in and out: the actions of all copies are joined, ordered
+    and clipped in one array operation, each copy makes one v5 step (`MaMuJoCoEnv.step_global`), and the
+    observations of all copies are gathered into one array. A joint step then costs little more than the v5 step.
+    Actions arrive checked by `BatchedEnv.step` (shape, dtype, finite); out-of-bound values are clipped, as
+    `MaMuJoCoEnv.step` clips them. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode` (and the renderer's `width`
+    and `height`) apply to copy 0 only, the copy `render` shows, so the other copies pay for no renderer.
+    """
+
+    def __init__(self, num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        rendering = {key: kwargs.pop(key) for key in ("render_mode", "width", "height") if key in kwargs}
+        self.copies = [
+            MaMuJoCoEnv(scenario, agent_conf, agent_obsk, **kwargs, **(rendering if i == 0 else {}))
+            for i in range(num_envs)
+        ]
+        first = self.copies[0]
+        self.num_envs = int(num_envs)
+        self.possible_agents = list(first.possible_agents)
+        self.metadata = first.metadata
+        self.render_mode = first.render_mode
+        self.state_space = first.state_space
+        self._full_state = first.observation_mode == "full_state"
+        self._obs_slices = [(agent, 0, first.state_space.shape[0]) for agent in self.possible_agents]
+        if not self._full_state:
+            self._obs_slices = list(first._obs_slices)
+        width = max(hi for _, _, hi in self._obs_slices)
+        self._to_actuator, self._low, self._high = first._to_actuator, first._low, first._high
+        self._seed_rng = np.random.default_rng()
+        self._obs = np.zeros((self.num_envs, width), dtype=np.float32)  # replaced, never written in place
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self.copies[0].observation_space(agent)
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Box:
+        return self.copies[0].action_space(agent)
+
+    def _observation_row(self, copy: MaMuJoCoEnv, state: np.ndarray) -> np.ndarray:
+        return state if self._full_state else copy._gathered(state)
+
+    def _split(self) -> AgentArrays:
+        if self._full_state:  # every agent sees the whole state: separate arrays, as the looped runner gives
+            return {agent: self._obs.copy() for agent in self.possible_agents}
+        return {agent: self._obs[:, lo:hi] for agent, lo, hi in self._obs_slices}
+
+    def _reset(self, env_mask: np.ndarray, seed: int | None) -> tuple[AgentArrays, dict[str, Any]]:
+        if seed is not None:
+            self._seed_rng = np.random.default_rng(seed)
+        infos_per_env: list[dict] = [{} for _ in self.copies]
+        obs = self._obs.copy()  # arrays handed out earlier (e.g. as final_obs) must not change
+        for i in np.flatnonzero(env_mask):
+            copy_seed = int(self._seed_rng.integers(2**31 - 1))  # the same stream as LoopedParallelEnv's
+            state, info = self.copies[i].gym_env.reset(seed=copy_seed)
+            self.copies[i]._after_reset(state)
+            obs[i] = self._observation_row(self.copies[i], state)
+            infos_per_env[i] = {self.possible_agents[0]: info}
+        self._obs = obs
+        return self._split(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
+
+    def _step(self, actions: AgentArrays) -> StepResult:
+        action = np.concatenate([actions[agent] for agent in self.possible_agents], axis=1, dtype=np.float64)
+        if self._to_actuator is not None:
+            action = action[:, self._to_actuator]
+        action.clip(self._low, self._high, out=action)
+        obs = np.empty_like(self._obs)
+        reward = np.empty(self.num_envs, dtype=np.float32)
+        terminated = np.empty(self.num_envs, dtype=bool)
+        truncated = np.empty(self.num_envs, dtype=bool)
+        infos_per_env = []
+        for i, copy in enumerate(self.copies):
+            state, reward[i], terminated[i], truncated[i], info = copy.step_global(action[i])
+            obs[i] = self._observation_row(copy, state)
+            infos_per_env.append({self.possible_agents[0]: info})
+        self._obs = obs
+        everywhere = np.ones(self.num_envs, dtype=bool)
+        return (
+            self._split(),
+            {agent: reward.copy() for agent in self.possible_agents},
+            {agent: terminated.copy() for agent in self.possible_agents},
+            {agent: truncated.copy() for agent in self.possible_agents},
+            stack_agent_infos(infos_per_env, everywhere, self.possible_agents, self.action_space),
+        )
+
+    def state(self) -> np.ndarray:
+        """The v5 observation of every copy, (num_envs, state_dim)."""
+        return np.stack([copy.state() for copy in self.copies])
+
+    def get_state(self) -> dict[str, Any]:
+        """Every copy's `MaMuJoCoEnv.get_state()`, the observations and the reset-seed stream."""
+        return {
+            "copies": [copy.get_state() for copy in self.copies],
+            "obs": self._obs.copy(),
+            "seed_rng": self._seed_rng.bit_generator.state,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        if len(state["copies"]) != self.num_envs or state["obs"].shape != self._obs.shape:
+            raise ValueError(
+                f"saved state holds {len(state['copies'])} copies with observations {state['obs'].shape}; "
+                f"this env has {self.num_envs} with {self._obs.shape}"
+            )
+        for copy, copy_state in zip(self.copies, state["copies"], strict=True):
+            copy.set_state(copy_state)
+        self._obs = state["obs"].astype(np.float32, copy=True)
+        self._seed_rng = np.random.default_rng()
+        self._seed_rng.bit_generator.state = state["seed_rng"]
+
+    def render(self) -> np.ndarray | None:
+        return self.copies[0].render()
+
+    def close(self) -> None:
+        for copy in self.copies:
+            copy.close()
+
+
+def batched_env(num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any) -> BatchedMaMuJoCo:
+    """`num_envs` copies of a multi-agent MuJoCo task for `cleandpo.vector.VectorEnv` (see `BatchedMaMuJoCo`)."""
+    return BatchedMaMuJoCo(num_envs, scenario, agent_conf, agent_obsk, **kwargs)
 
 
 class _Unusual(Exception):
