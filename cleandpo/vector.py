@@ -15,6 +15,8 @@ env copy, e.g. ``obs["agent_0"].shape == (num_envs, *obs_shape)``. Agents may di
 from __future__ import annotations
 
 import abc
+import functools
+import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -42,7 +44,7 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
         if isinstance(space, gymnasium.spaces.Discrete):
             if action.shape != (num_envs,):
                 raise ValueError(f"action of {agent!r} has shape {action.shape}; expected ({num_envs},) integers")
-            if not np.issubdtype(action.dtype, np.integer):
+            if action.dtype.kind not in "iu":  # numpy's integer kinds (bool is not one)
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected integers in [0, {space.n})")
             bad = (action < space.start) | (action >= space.start + space.n)
             if bad.any():
@@ -54,9 +56,11 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
             expected = (num_envs, *space.shape)
             if action.shape != expected:
                 raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {expected}")
-            if not np.issubdtype(action.dtype, np.floating):
+            if action.dtype.kind != "f":
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
-            if not np.isfinite(action).all():
+            flat = action.reshape(-1)
+            # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
+            if not math.isfinite(flat.dot(flat)) and not np.isfinite(action).all():
                 raise ValueError(f"action of {agent!r} contains NaN or inf: {action}")
         else:
             raise TypeError(f"action space {space} of {agent!r} is not supported (Discrete or Box)")
@@ -267,7 +271,8 @@ class LoopedParallelEnv(BatchedEnv):
 
     def _step(self, actions):
         agents = self.possible_agents
-        per_copy_actions = [dict(zip(agents, row, strict=True)) for row in zip(*(actions[a] for a in agents))]
+        rows = zip(*(actions[a] for a in agents), strict=True)  # copy i's action of every agent
+        per_copy_actions = [dict(zip(agents, row, strict=True)) for row in rows]
         rewards_per_env, terms_per_env, truncs_per_env, infos_per_env = [], [], [], []
         for i, env in enumerate(self.envs):
             self._last_obs[i], reward, term, trunc, info = env.step(per_copy_actions[i])
@@ -368,7 +373,8 @@ class VectorEnv:
 
     def step(self, actions: dict[str, Any]) -> StepResult:
         obs, rewards, terms, truncs, infos = self.env.step(actions)
-        team_reward = np.mean([rewards[a] for a in self.agents], axis=0)
+        # the mean over agents, added row by row (what np.mean over the agent axis computes, in a third of the time)
+        team_reward = functools.reduce(np.add, [rewards[a] for a in self.agents]) / self.num_agents
         self._episode_return += team_reward
         self._episode_length += 1
         done = np.logical_and.reduce([terms[a] | truncs[a] for a in self.agents])

@@ -500,6 +500,8 @@ class BatchedMaMuJoCo(BatchedEnv):
             self._obs_slices = list(first._obs_slices)
         width = max(hi for _, _, hi in self._obs_slices)
         self._to_actuator, self._low, self._high = first._to_actuator, first._low, first._high
+        # the gather index into the v5 observation, where that is every agent's source (the default: see `_locate`)
+        self._gather = first._gather if first.observation_mode == "obsk" and not first._source_names else None
         self._seed_rng = np.random.default_rng()
         self._obs = np.zeros((self.num_envs, width), dtype=np.float32)  # replaced, never written in place
 
@@ -536,24 +538,40 @@ class BatchedMaMuJoCo(BatchedEnv):
         if self._to_actuator is not None:
             action = action[:, self._to_actuator]
         action.clip(self._low, self._high, out=action)
-        obs = np.empty_like(self._obs)
+        states = np.empty((self.num_envs, self.state_space.shape[0]))
         reward = np.empty(self.num_envs, dtype=np.float32)
         terminated = np.empty(self.num_envs, dtype=bool)
         truncated = np.empty(self.num_envs, dtype=bool)
-        infos_per_env = []
+        infos = []
         for i, copy in enumerate(self.copies):
-            state, reward[i], terminated[i], truncated[i], info = copy.step_global(action[i])
-            obs[i] = self._observation_row(copy, state)
-            infos_per_env.append({self.possible_agents[0]: info})
-        self._obs = obs
-        everywhere = np.ones(self.num_envs, dtype=bool)
+            states[i], reward[i], terminated[i], truncated[i], info = copy.step_global(action[i])
+            infos.append(info)
+        if self._gather is not None:  # every observation indexes the v5 observation: one gather for all copies
+            self._obs = states[:, self._gather].astype(np.float32)
+        else:
+            self._obs = np.stack([self._observation_row(copy, copy._state) for copy in self.copies], dtype=np.float32)
+        for shared in (reward, terminated, truncated):
+            shared.flags.writeable = False  # one array serves every agent (they share reward and done)
         return (
             self._split(),
-            {agent: reward.copy() for agent in self.possible_agents},
-            {agent: terminated.copy() for agent in self.possible_agents},
-            {agent: truncated.copy() for agent in self.possible_agents},
-            stack_agent_infos(infos_per_env, everywhere, self.possible_agents, self.action_space),
+            dict.fromkeys(self.possible_agents, reward),
+            dict.fromkeys(self.possible_agents, terminated),
+            dict.fromkeys(self.possible_agents, truncated),
+            self._stack_infos(infos),
         )
+
+    def _stack_infos(self, infos: list[dict]) -> dict[str, np.ndarray]:
+        """The v5 step infos as per-env arrays, as `stack_agent_infos` makes them (the usual case in one pass)."""
+        keys = infos[0].keys()
+        if any(info.keys() != keys for info in infos):
+            everywhere = np.ones(self.num_envs, dtype=bool)
+            per_agent = [{self.possible_agents[0]: info} for info in infos]
+            return stack_agent_infos(per_agent, everywhere, self.possible_agents, self.action_space)
+        return {
+            key: np.array([info[key] for info in infos])
+            for key, value in infos[0].items()
+            if np.isscalar(value) or isinstance(value, np.ndarray)
+        }
 
     def state(self) -> np.ndarray:
         """The v5 observation of every copy, (num_envs, state_dim)."""
