@@ -1,4 +1,5 @@
-"""What the script tests share: importing a script from algos/, running it as a user would, reading its logs."""
+"""What the tests share: importing a script from algos/, running it as a user would, reading its logs, and comparing
+nested env outputs exactly."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ALGOS = Path(__file__).resolve().parents[1] / "algos"
@@ -42,3 +44,18 @@ def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     accumulator = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})
     accumulator.Reload()
     return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+
+
+def assert_same(a, b, where: str = "") -> None:
+    """Equal element for element and dtype for dtype, through nested tuples, lists and dicts."""
+    if isinstance(a, tuple | list):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            assert_same(a[key], b[key], f"{where}/{key}")
+    else:
+        assert np.asarray(a).dtype == np.asarray(b).dtype and np.shape(a) == np.shape(b), where
+        np.testing.assert_array_equal(a, b, err_msg=where)

@@ -6,6 +6,7 @@ import functools
 
 import numpy as np
 import pytest
+from scripts_support import assert_same
 
 from cleandpo.envs import mamujoco
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
@@ -40,20 +41,6 @@ def random_actions(envs: VectorEnv, rng: np.random.Generator) -> dict[str, np.nd
         actions[agent] = rng.uniform(1.5 * space.low, 1.5 * space.high, (envs.num_envs, *space.shape))
         actions[agent] = actions[agent].astype(np.float32)
     return actions
-
-
-def assert_same(a, b):
-    if isinstance(a, tuple):
-        assert len(a) == len(b)
-        for x, y in zip(a, b, strict=True):
-            assert_same(x, y)
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys()
-        for key in a:
-            assert_same(a[key], b[key])
-    else:
-        assert a.dtype == b.dtype and a.shape == b.shape
-        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize(("scenario", "agent_conf", "obsk", "kwargs"), CASES)

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from scripts_support import run_script, scalars
+from scripts_support import assert_same, run_script, scalars
 
 from cleandpo.envs import mamujoco
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
@@ -22,21 +22,6 @@ EPISODE = 13  # short episodes, so the steps after a save cross truncations and 
 @pytest.fixture(autouse=True)
 def _mujoco_log_in_tmp(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
-
-
-def assert_same(a, b, where: str = "") -> None:
-    """Equal element for element and dtype for dtype, through nested tuples, lists and dicts."""
-    if isinstance(a, tuple | list):
-        assert type(a) is type(b) and len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), where
-        for key in a:
-            assert_same(a[key], b[key], f"{where}/{key}")
-    else:
-        assert np.asarray(a).dtype == np.asarray(b).dtype, where
-        np.testing.assert_array_equal(a, b, err_msg=where)
 
 
 def random_actions(spaces: dict, num_envs: int, steps: int, seed: int) -> list[dict[str, np.ndarray]]:

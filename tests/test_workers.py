@@ -12,6 +12,7 @@ import gymnasium
 import numpy as np
 import pytest
 from pettingzoo import ParallelEnv
+from scripts_support import assert_same
 
 from cleandpo.envs import mamujoco
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
@@ -33,20 +34,6 @@ def _no_hang(tmp_path, monkeypatch):
     yield
     signal.alarm(0)
     signal.signal(signal.SIGALRM, previous)
-
-
-def assert_same(a, b, where: str):
-    if isinstance(a, tuple):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), where
-        for key in a:
-            assert_same(a[key], b[key], f"{where}/{key}")
-    else:
-        assert np.asarray(a).dtype == np.asarray(b).dtype, where
-        np.testing.assert_array_equal(a, b, err_msg=where)
 
 
 def test_same_results_as_looped_parallel_env():
