@@ -28,7 +28,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     torch_threads: int = 1
-    """CPU threads for torch; one is fastest for networks this small, above all on a shared machine"""
+    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
     track: bool = False
     """if toggled, this experiment will be tracked with Weights and Biases"""
     wandb_project_name: str = "cleandpo"
