@@ -9,9 +9,11 @@ follow the same trajectories and do the same physics. Many copies: 8 copies of o
 `LoopedParallelEnv` and over `SubprocessBatchedEnv` with 2 workers, against 8 raw v5 envs stepped in a loop. A joint
 step is one step of all agents of one copy. The measurements alternate over rounds (in reverse order every other
 round); each round's rate is divided by the raw env's rate of the same round and the median of those ratios is
-reported, since on a shared machine the load drifts between rounds.
+reported, since on a shared machine the load drifts between rounds. First, the steadiest comparison of single
+copies: a lockstep run in which raw, ours and mamujoco_v1 take each action in turn, every step timed (`lockstep`).
 
     python benchmarks/mamujoco_env.py [--seconds 1] [--rounds 10] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
+                                      [--lockstep-steps 20000]
 """
 
 from __future__ import annotations
@@ -90,12 +92,7 @@ def parallel_env_loop(env, seconds: float, scenario: str = "HalfCheetah") -> tup
     Split in agent order: for our contiguous partitions (all of HalfCheetah's) that is the raw env's very action.
     """
     env.reset(seed=0)
-    pool = action_pool(gymnasium.make(f"{scenario}-v5").action_space)
-    sizes = [env.action_space(a).shape[0] for a in env.possible_agents]
-    bounds = np.cumsum(sizes)[:-1]
-    actions = [
-        {a: part.copy() for a, part in zip(env.possible_agents, np.split(row, bounds), strict=True)} for row in pool
-    ]
+    actions = split_pool(env, scenario)
 
     def step(i: int) -> None:
         env.step(actions[i])
@@ -103,6 +100,60 @@ def parallel_env_loop(env, seconds: float, scenario: str = "HalfCheetah") -> tup
             env.reset()
 
     return timed(step, seconds)
+
+
+def split_pool(env, scenario: str) -> list[dict[str, np.ndarray]]:
+    """The v5 action pool split into each agent's part, in agent order (for our contiguous partitions and
+    mamujoco_v1's HalfCheetah the very v5 action, so every env follows the raw env's trajectory)."""
+    pool = action_pool(gymnasium.make(f"{scenario}-v5").action_space)
+    sizes = [env.action_space(a).shape[0] for a in env.possible_agents]
+    bounds = np.cumsum(sizes)[:-1]
+    agents = env.possible_agents
+    return [{a: part.copy() for a, part in zip(agents, np.split(row, bounds), strict=True)} for row in pool]
+
+
+def lockstep(scenario: str, contenders: dict[str, object], steps: int) -> dict[str, float]:
+    """Microseconds per step of raw v5 and each ParallelEnv in `contenders`, stepped in turn on the same actions.
+
+    Every env takes step i right after the others took theirs (in reverse order every other step), so all of them
+    see the same machine load at almost the same moment and follow the same trajectory (the same physics and the
+    same resets). On a shared machine whose speed drifts from second to second this compares per-step costs far
+    more steadily than timing each env for a second in turn. Each step is timed with `perf_counter_ns`, whose cost
+    (tens of ns) every env pays alike; the first `POOL` steps warm up and are not counted.
+    """
+    raw = gymnasium.make(f"{scenario}-v5")
+    pool = action_pool(raw.action_space)
+
+    def raw_step(k: int) -> None:
+        _, _, terminated, truncated, _ = raw.step(pool[k])
+        if terminated or truncated:
+            raw.reset()
+
+    def parallel_step(env, actions: list[dict[str, np.ndarray]]) -> Callable[[int], None]:
+        def step(k: int) -> None:
+            env.step(actions[k])
+            if not env.agents:
+                env.reset()
+
+        return step
+
+    raw.reset(seed=0)
+    steppers = [raw_step]
+    for env in contenders.values():
+        env.reset(seed=0)
+        steppers.append(parallel_step(env, split_pool(env, scenario)))
+    totals = [0] * len(steppers)
+    clock = time.perf_counter_ns
+    order = list(enumerate(steppers))
+    for i in range(POOL + steps):
+        k = i % POOL
+        for j, step in order if i % 2 else order[::-1]:
+            start = clock()
+            step(k)
+            if i >= POOL:
+                totals[j] += clock() - start
+    names = [f"gymnasium {scenario}-v5 (raw)", *contenders]
+    return {name: total / steps / 1e3 for name, total in zip(names, totals, strict=True)}
 
 
 def vector_loop(batched, seconds: float) -> tuple[float, float]:
@@ -129,11 +180,23 @@ def main() -> None:
         default=[],
         help="more SCENARIO:AGENT_CONF tasks to compare with their raw v5 env (obsk 2), e.g. Ant:4x2 Humanoid:17x1",
     )
+    parser.add_argument(
+        "--lockstep-steps",
+        type=int,
+        default=20_000,
+        help="steps of the lockstep comparison of single copies (every env steps each action in turn); 0 skips it",
+    )
     args = parser.parse_args()
-    if args.seconds <= 0 or args.rounds < 1 or args.copies < 1 or not 1 <= args.workers <= args.copies:
+    if (
+        args.seconds <= 0
+        or args.rounds < 1
+        or args.copies < 1
+        or not 1 <= args.workers <= args.copies
+        or args.lockstep_steps < 0
+    ):
         parser.error(
-            f"need --seconds > 0, --rounds >= 1, --copies >= 1, 1 <= --workers <= --copies; got {args.seconds}, "
-            f"{args.rounds}, {args.copies}, {args.workers}"
+            f"need --seconds > 0, --rounds >= 1, --copies >= 1, 1 <= --workers <= --copies, --lockstep-steps >= 0; "
+            f"got {args.seconds}, {args.rounds}, {args.copies}, {args.workers}, {args.lockstep_steps}"
         )
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # pettingzoo's notice on importing the reference
     from gymnasium_robotics import mamujoco_v1
@@ -144,6 +207,11 @@ def main() -> None:
     make = functools.partial(mamujoco.parallel_env, "HalfCheetah", "3x2", 2)
     looped = LoopedParallelEnv([make] * args.copies)
     subprocess = SubprocessBatchedEnv([make] * args.copies, num_workers=args.workers)
+    tasks = [("HalfCheetah", "3x2")]
+    for task in args.extra_tasks:
+        scenario, _, agent_conf = task.partition(":")
+        mamujoco.parallel_env(scenario, agent_conf, 2)  # raises a ValueError naming the choices if unknown
+        tasks.append((scenario, agent_conf))
     single = {
         "gymnasium HalfCheetah-v5 (raw)": lambda: raw_gymnasium(args.seconds),
         "cleandpo 3x2 obsk 2": lambda: parallel_env_loop(ours_3x2, args.seconds),
@@ -159,15 +227,33 @@ def main() -> None:
             subprocess, args.seconds
         ),
     }
-    for task in args.extra_tasks:
-        scenario, _, agent_conf = task.partition(":")
-        env = mamujoco.parallel_env(scenario, agent_conf, 2)  # raises a ValueError naming the choices if unknown
+    for scenario, agent_conf in tasks[1:]:
+        env = mamujoco.parallel_env(scenario, agent_conf, 2)
         single[f"gymnasium {scenario}-v5 (raw)"] = functools.partial(raw_gymnasium, args.seconds, scenario)
         single[f"cleandpo {scenario} {agent_conf} obsk 2"] = functools.partial(
             parallel_env_loop, env, args.seconds, scenario
         )
-    results: dict[str, list[tuple[float, float]]] = {name: [] for name in (*single, *vector)}
     load_before = os.getloadavg()[0]
+    if args.lockstep_steps:
+        print(
+            f"Lockstep: every env steps each of {args.lockstep_steps:,} random actions right after the others "
+            "(same trajectories, same moment); microseconds per joint step"
+        )
+        print(f"{'env':<34}{'us/step':>9}{'vs raw':>8}{'vs v1':>7}")
+        for scenario, agent_conf in tasks:
+            contenders = {f"cleandpo {scenario} {agent_conf} obsk 2": mamujoco.parallel_env(scenario, agent_conf, 2)}
+            if scenario == "HalfCheetah":
+                contenders["cleandpo HalfCheetah 2x3 obsk 2"] = mamujoco.parallel_env("HalfCheetah", "2x3", 2)
+                contenders["mamujoco_v1 HalfCheetah 2x3 obsk 2"] = mamujoco_v1.parallel_env(
+                    "HalfCheetah", "2x3", agent_obsk=2
+                )
+            costs = lockstep(scenario, contenders, args.lockstep_steps)
+            raw_cost, v1_cost = next(iter(costs.values())), costs.get("mamujoco_v1 HalfCheetah 2x3 obsk 2")
+            for name, cost in costs.items():
+                v1 = f"{v1_cost / cost:>7.2f}" if v1_cost else f"{'-':>7}"
+                print(f"{name:<34}{cost:>9.2f}{raw_cost / cost:>8.3f}{v1}")
+        print()
+    results: dict[str, list[tuple[float, float]]] = {name: [] for name in (*single, *vector)}
     try:
         for round_ in range(args.rounds):
             measures = [*single.items(), *vector.items()]

@@ -164,7 +164,8 @@ class MaMuJoCoEnv(ParallelEnv):
             self._observation_spaces[agent] = gymnasium.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
         self._state: np.ndarray | None = None
         self._time_limit, self._pass_through = _wrapper_roles(self.gym_env)
-        self._v5_step = self.gym_env.unwrapped.step
+        self._lean_step = _LeanV5Step.for_env(self.gym_env.unwrapped)
+        self._v5_step = self.gym_env.unwrapped.step if self._lean_step is None else self._lean_step
         self._direct = False  # whether `step` may call the v5 env itself (see `_can_step_directly`)
 
     # --- construction of the observation gather -------------------------------------------------------------------
@@ -264,6 +265,8 @@ class MaMuJoCoEnv(ParallelEnv):
     def _after_reset(self, state: np.ndarray) -> None:
         if self.observation_mode == "obsk" and self._source_names:
             self._bind_sources()  # in case the gymnasium env replaced its MjData
+        if self._lean_step is not None:
+            self._lean_step.bind()  # likewise, and a changed timestep or frame skip
         self._state = state
         self.agents = list(self.possible_agents)
 
@@ -459,6 +462,8 @@ class MaMuJoCoEnv(ParallelEnv):
         unwrapped._np_random_seed = state["np_random_seed"]
         self.agents = list(state["agents"])
         self._state = None if state["state"] is None else np.array(state["state"])
+        if self._lean_step is not None:
+            self._lean_step.bind()
         self._direct = self._can_step_directly()
 
     def render(self) -> np.ndarray | None:
@@ -466,6 +471,56 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def close(self) -> None:
         self.gym_env.close()
+
+
+class _LeanV5Step:
+    """HalfCheetah-v5's `step`, restated with fewer Python calls: the same operations on the same values, so the
+    same bits (tests/test_mamujoco.py compares the two step by step, with default and non-default parameters).
+
+    HalfCheetah is the cheapest v5 robot to simulate (about 27 us of mj_step on a 2-core machine), so the 9 us of
+    Python that gymnasium's step adds around it (a copy of the action to check its shape, the `dt` property, two
+    `flatten` copies, three dicts) are a quarter of the step; this does the same work in about 6 us. The other
+    robots simulate for longer, so their own steps are used as they are. Only for the exact gymnasium class (a
+    subclass may change the step) and not with ``render_mode="human"`` (whose step also draws a frame).
+    """
+
+    def __init__(self, env: Any):
+        self.env = env
+        self.bind()
+
+    @classmethod
+    def for_env(cls, env: Any) -> _LeanV5Step | None:
+        from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+        return cls(env) if type(env) is HalfCheetahEnv and env.render_mode != "human" else None
+
+    def bind(self) -> None:
+        """Cache the MuJoCo arrays and constants the step reads; called again at every reset."""
+        env = self.env
+        self.model, self.data = env.model, env.data
+        self.qpos, self.qvel, self.ctrl = env.data.qpos, env.data.qvel, env.data.ctrl
+        self.frame_skip, self.dt = env.frame_skip, env.dt
+        self.first_observed = 1 if env._exclude_current_positions_from_observation else 0
+
+    def __call__(self, action: np.ndarray) -> tuple[np.ndarray, np.float64, bool, bool, dict[str, np.float64]]:
+        """One v5 step with a float64 action of the right shape (what `MaMuJoCoEnv.global_action` makes)."""
+        env, qpos = self.env, self.qpos
+        x_position_before = qpos[0]
+        self.ctrl[:] = action
+        mujoco.mj_step(self.model, self.data, self.frame_skip)
+        mujoco.mj_rnePostConstraint(self.model, self.data)
+        x_position_after = qpos[0]
+        x_velocity = (x_position_after - x_position_before) / self.dt
+        observation = np.concatenate((qpos[self.first_observed :], self.qvel))
+        forward_reward = env._forward_reward_weight * x_velocity
+        ctrl_cost = env._ctrl_cost_weight * np.sum(np.square(action))
+        info = {
+            "x_position": x_position_after,
+            "x_velocity": x_velocity,
+            "reward_forward": forward_reward,
+            "reward_ctrl": -ctrl_cost,
+        }
+        return observation, forward_reward - ctrl_cost, False, False, info
 
 
 class BatchedMaMuJoCo(BatchedEnv):

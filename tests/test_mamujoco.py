@@ -356,6 +356,66 @@ def test_stepping_past_gymnasiums_wrappers_changes_nothing(scenario, agent_conf,
     assert fast._direct and not wrapped._direct and ends >= 5
 
 
+LEAN_PARAMETERS = [
+    {},
+    {
+        "forward_reward_weight": 2.5,
+        "ctrl_cost_weight": 0.3,
+        "exclude_current_positions_from_observation": False,
+        "frame_skip": 3,
+        "max_episode_steps": 250,
+    },
+]
+
+
+@pytest.mark.parametrize("kwargs", LEAN_PARAMETERS)
+def test_lean_halfcheetah_step_is_gymnasiums_step_bit_for_bit(kwargs):
+    """HalfCheetah steps through `_LeanV5Step` instead of gymnasium's own step: every output must be the same bits.
+
+    Compared with a plain gymnasium env over 1200 clipped random actions and the resets between episodes, with the
+    default and with non-default parameters; then once more after the model's timestep changes between episodes
+    (the lean step rereads it at reset).
+    """
+    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 2, **kwargs)
+    assert ours._lean_step is not None
+    single = gymnasium.make("HalfCheetah-v5", **kwargs)
+    rng = np.random.default_rng(4)
+    ours.reset(seed=2), single.reset(seed=2)
+    episodes = 0
+    for t in range(1200):
+        if t == 1100:
+            for env in (ours.gym_env, single):
+                env.unwrapped.model.opt.timestep = 0.02
+            ours.reset(), single.reset()
+        actions = {a: rng.uniform(-1.5, 1.5, 2).astype(np.float32) for a in ours.possible_agents}
+        _, rewards, terms, truncs, infos = ours.step(actions)
+        state, reward, term, trunc, info = single.step(ours.global_action(actions))
+        np.testing.assert_array_equal(ours.state(), state, err_msg=f"step {t}")
+        assert (rewards["agent_0"], terms["agent_0"], truncs["agent_0"]) == (reward, term, trunc), t
+        assert infos["agent_0"].keys() == info.keys()
+        for key, value in info.items():
+            assert type(infos["agent_0"][key]) is type(value) and infos["agent_0"][key] == value, (t, key)
+        if trunc:
+            episodes += 1
+            ours.reset(), single.reset()
+    assert ours._direct and episodes >= (1 if not kwargs else 3)
+    assert ours.gym_env.unwrapped.dt == single.unwrapped.dt == 0.02 * ours.gym_env.unwrapped.frame_skip
+
+
+def test_lean_step_only_where_it_restates_gymnasiums_step():
+    """Other robots, subclasses of HalfCheetahEnv and human rendering keep gymnasium's own step."""
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+    class Faster(HalfCheetahEnv):
+        pass
+
+    assert mamujoco._LeanV5Step.for_env(gymnasium.make("HalfCheetah-v5").unwrapped) is not None
+    assert mamujoco._LeanV5Step.for_env(Faster()) is None
+    assert mamujoco._LeanV5Step.for_env(gymnasium.make("Hopper-v5").unwrapped) is None
+    assert mamujoco._LeanV5Step.for_env(HalfCheetahEnv(render_mode="human")) is None
+    assert mamujoco.parallel_env("Walker2d", "3x2", 1)._lean_step is None
+
+
 def test_observation_dimensions_published_at_obsk_2():
     """The sizes mamujoco_v1 documents (REFERENCE.md section 5), independent of our code."""
     expected = {
