@@ -81,7 +81,7 @@ def main() -> None:
     header = f"{'copies stepped':<26}{'steps/s':>9}{'rollout steps/s':>17}{'rollout s/iter':>16}{'update s/iter':>15}"
     print(header)
     for workers in args.workers:
-        label = "in-process (looped)" if workers == 0 else f"{workers} subprocess workers"
+        label = "in-process (batched_env)" if workers == 0 else f"{workers} subprocess worker{'s' * (workers > 1)}"
         print(
             f"{label:<26}{median(workers, 'sps'):>9,.0f}{median(workers, 'rollout_sps'):>17,.0f}"
             f"{median(workers, 'rollout'):>16.3f}{median(workers, 'update'):>15.3f}"
