@@ -481,12 +481,17 @@ class _LeanV5Step:
     Python that gymnasium's step adds around it (a copy of the action to check its shape, the `dt` property, two
     `flatten` copies, three dicts) are a quarter of the step; this does the same work in about 6 us. The other
     robots simulate for longer, so their own steps are used as they are. Only for the exact gymnasium class (a
-    subclass may change the step) and not with ``render_mode="human"`` (whose step also draws a frame).
+    subclass may change the step), not with ``render_mode="human"`` (whose step also draws a frame), and only while
+    the methods it restates are gymnasium's own (checked at every reset: a patched reward is honoured).
     """
 
     def __init__(self, env: Any):
         self.env = env
         self.bind()
+
+    # What the lean step restates; if any is replaced (reward shaping by patching the class or the instance), the
+    # env's own step runs instead.
+    RESTATED = ("step", "_get_rew", "_get_obs", "control_cost", "do_simulation", "_step_mujoco_simulation", "dt")
 
     @classmethod
     def for_env(cls, env: Any) -> _LeanV5Step | None:
@@ -494,9 +499,20 @@ class _LeanV5Step:
 
         return cls(env) if type(env) is HalfCheetahEnv and env.render_mode != "human" else None
 
+    def restates_env(self) -> bool:
+        """Whether every method the lean step restates is still gymnasium's own (not patched on class or instance)."""
+        env = self.env
+        for name in self.RESTATED:
+            attribute = getattr(type(env), name)
+            function = attribute.fget if isinstance(attribute, property) else attribute
+            if name in vars(env) or not getattr(function, "__module__", "").startswith("gymnasium.envs.mujoco."):
+                return False
+        return True
+
     def bind(self) -> None:
         """Cache the MuJoCo arrays and constants the step reads; called again at every reset."""
         env = self.env
+        self.active = self.restates_env()
         self.model, self.data = env.model, env.data
         self.qpos, self.qvel, self.ctrl = env.data.qpos, env.data.qvel, env.data.ctrl
         self.frame_skip, self.dt = env.frame_skip, env.dt
@@ -505,6 +521,8 @@ class _LeanV5Step:
     def __call__(self, action: np.ndarray) -> tuple[np.ndarray, np.float64, bool, bool, dict[str, np.float64]]:
         """One v5 step with a float64 action of the right shape (what `MaMuJoCoEnv.global_action` makes)."""
         env, qpos = self.env, self.qpos
+        if not self.active:
+            return env.step(action)
         x_position_before = qpos[0]
         self.ctrl[:] = action
         mujoco.mj_step(self.model, self.data, self.frame_skip)

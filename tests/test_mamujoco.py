@@ -416,6 +416,29 @@ def test_lean_step_only_where_it_restates_gymnasiums_step():
     assert mamujoco.parallel_env("Walker2d", "3x2", 1)._lean_step is None
 
 
+def test_lean_step_honours_a_patched_reward(monkeypatch):
+    """Reward shaping by patching gymnasium's class or one env instance must reach our rewards (checked at reset)."""
+    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
+
+    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 1)
+    zero = {a: np.zeros(2, np.float32) for a in ours.possible_agents}
+    ours.reset(seed=0)
+    ours.step(zero)
+    assert ours.step(zero)[1]["agent_0"] != 7.0
+
+    monkeypatch.setattr(HalfCheetahEnv, "_get_rew", lambda self, x_velocity, action: (7.0, {}))
+    ours.reset(seed=0)
+    assert [ours.step(zero)[1]["agent_0"] for _ in range(3)] == [7.0] * 3
+    monkeypatch.undo()
+
+    ours.reset(seed=0)
+    assert ours.step(zero)[1]["agent_0"] != 7.0
+    ours.gym_env.unwrapped.control_cost = lambda action: 100.0
+    ours.reset(seed=0)
+    rewards = [ours.step(zero)[1]["agent_0"] for _ in range(3)]
+    assert all(reward < -99 for reward in rewards)
+
+
 def test_observation_dimensions_published_at_obsk_2():
     """The sizes mamujoco_v1 documents (REFERENCE.md section 5), independent of our code."""
     expected = {
