@@ -11,6 +11,9 @@ little more than a step of the underlying Gymnasium environment. Docs: docs/envs
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import inspect
 import math
 import os
 import sys
@@ -489,9 +492,13 @@ class _LeanV5Step:
         self.env = env
         self.bind()
 
-    # What the lean step restates; if any is replaced (reward shaping by patching the class or the instance), the
-    # env's own step runs instead.
+    # What the lean step restates. If any is replaced (reward shaping by patching the class or the instance) or its
+    # source is not one verified below (a gymnasium release that changed it), the env's own step runs instead.
     RESTATED = ("step", "_get_rew", "_get_obs", "control_cost", "do_simulation", "_step_mujoco_simulation", "dt")
+    # sha256 of the RESTATED methods' source (`_source_fingerprint`) in the gymnasium releases checked to match.
+    VERIFIED_SOURCES = {
+        "d09e602ff01dfc8805f0bf5e710cae0fc3d6b5d6a8e4ee33a799376336a64720": "gymnasium 1.0.0 to 1.4.0 (all releases)",
+    }
 
     @classmethod
     def for_env(cls, env: Any) -> _LeanV5Step | None:
@@ -500,14 +507,11 @@ class _LeanV5Step:
         return cls(env) if type(env) is HalfCheetahEnv and env.render_mode != "human" else None
 
     def restates_env(self) -> bool:
-        """Whether every method the lean step restates is still gymnasium's own (not patched on class or instance)."""
+        """Whether every method the lean step restates is gymnasium's own, in a verified version (not patched)."""
         env = self.env
-        for name in self.RESTATED:
-            attribute = getattr(type(env), name)
-            function = attribute.fget if isinstance(attribute, property) else attribute
-            if name in vars(env) or not getattr(function, "__module__", "").startswith("gymnasium.envs.mujoco."):
-                return False
-        return True
+        if any(name in vars(env) for name in self.RESTATED):
+            return False
+        return _source_fingerprint(type(env), self.RESTATED) in self.VERIFIED_SOURCES
 
     def bind(self) -> None:
         """Cache the MuJoCo arrays and constants the step reads; called again at every reset."""
@@ -539,6 +543,24 @@ class _LeanV5Step:
             "reward_ctrl": -ctrl_cost,
         }
         return observation, forward_reward - ctrl_cost, False, False, info
+
+
+def _source_fingerprint(cls: type, names: Sequence[str]) -> str | None:
+    """sha256 of the source code of `cls`'s methods (or properties) `names`; None if some source is unavailable."""
+    functions = []
+    for name in names:
+        attribute = getattr(cls, name)
+        functions.append(attribute.fget if isinstance(attribute, property) else attribute)
+    return _fingerprint_functions(tuple(functions))
+
+
+@functools.lru_cache(maxsize=16)
+def _fingerprint_functions(functions: tuple[Any, ...]) -> str | None:
+    try:
+        source = "\n".join(inspect.getsource(function) for function in functions)
+    except (OSError, TypeError):
+        return None
+    return hashlib.sha256(source.encode()).hexdigest()
 
 
 class BatchedMaMuJoCo(BatchedEnv):

@@ -378,6 +378,11 @@ def test_lean_halfcheetah_step_is_gymnasiums_step_bit_for_bit(kwargs):
     """
     ours = mamujoco.parallel_env("HalfCheetah", "3x2", 2, **kwargs)
     assert ours._lean_step is not None
+    if not ours._lean_step.active:
+        pytest.fail(
+            f"gymnasium {gymnasium.__version__}'s HalfCheetah-v5 step differs from the versions _LeanV5Step was "
+            "checked against; compare it with _LeanV5Step and add its fingerprint to VERIFIED_SOURCES"
+        )
     single = gymnasium.make("HalfCheetah-v5", **kwargs)
     rng = np.random.default_rng(4)
     ours.reset(seed=2), single.reset(seed=2)
@@ -414,6 +419,25 @@ def test_lean_step_only_where_it_restates_gymnasiums_step():
     assert mamujoco._LeanV5Step.for_env(gymnasium.make("Hopper-v5").unwrapped) is None
     assert mamujoco._LeanV5Step.for_env(HalfCheetahEnv(render_mode="human")) is None
     assert mamujoco.parallel_env("Walker2d", "3x2", 1)._lean_step is None
+
+
+def test_lean_step_steps_aside_for_unverified_gymnasium_sources(monkeypatch):
+    """An unknown source (a future gymnasium that changed the step) runs gymnasium's own step, with its results."""
+    monkeypatch.setattr(mamujoco._LeanV5Step, "VERIFIED_SOURCES", {})
+    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 1)
+    assert ours._lean_step is not None and not ours._lean_step.active
+    single = gymnasium.make("HalfCheetah-v5")
+    ours.reset(seed=0), single.reset(seed=0)
+    calls = []
+    original = type(ours.gym_env.unwrapped).step
+    monkeypatch.setattr(type(ours.gym_env.unwrapped), "step", lambda self, a: calls.append(1) or original(self, a))
+    for _ in range(3):
+        actions = {a: np.full(2, 0.3, np.float32) for a in ours.possible_agents}
+        _, rewards, *_ = ours.step(actions)
+        _, reward, *_ = single.step(ours.global_action(actions))
+        assert rewards["agent_0"] == reward
+    assert len(calls) == 6  # gymnasium's step ran for ours as well as for the plain env
+    assert mamujoco._source_fingerprint(type(single.unwrapped), ["step"]) is not None
 
 
 def test_lean_step_honours_a_patched_reward(monkeypatch):
