@@ -485,12 +485,9 @@ class _LeanV5Step:
     `flatten` copies, three dicts) are a quarter of the step; this does the same work in about 6 us. The other
     robots simulate for longer, so their own steps are used as they are. Only for the exact gymnasium class (a
     subclass may change the step), not with ``render_mode="human"`` (whose step also draws a frame), and only while
-    the methods it restates are gymnasium's own (checked at every reset: a patched reward is honoured).
+    the methods it restates are those of a verified gymnasium release (checked at every reset, so a patched reward
+    is honoured and a gymnasium that changed its step keeps that step).
     """
-
-    def __init__(self, env: Any):
-        self.env = env
-        self.bind()
 
     # What the lean step restates. If any is replaced (reward shaping by patching the class or the instance) or its
     # source is not one verified below (a gymnasium release that changed it), the env's own step runs instead.
@@ -499,6 +496,10 @@ class _LeanV5Step:
     VERIFIED_SOURCES = {
         "d09e602ff01dfc8805f0bf5e710cae0fc3d6b5d6a8e4ee33a799376336a64720": "gymnasium 1.0.0 to 1.4.0 (all releases)",
     }
+
+    def __init__(self, env: Any):
+        self.env = env
+        self.bind()
 
     @classmethod
     def for_env(cls, env: Any) -> _LeanV5Step | None:
@@ -546,10 +547,12 @@ class _LeanV5Step:
 
 
 def _source_fingerprint(cls: type, names: Sequence[str]) -> str | None:
-    """sha256 of the source code of `cls`'s methods (or properties) `names`; None if some source is unavailable."""
+    """sha256 of the source code of `cls`'s methods (or properties) `names`; None if one is missing or has no source."""
     functions = []
     for name in names:
-        attribute = getattr(cls, name)
+        attribute = getattr(cls, name, None)
+        if attribute is None:
+            return None
         functions.append(attribute.fget if isinstance(attribute, property) else attribute)
     return _fingerprint_functions(tuple(functions))
 

@@ -438,6 +438,7 @@ def test_lean_step_steps_aside_for_unverified_gymnasium_sources(monkeypatch):
         assert rewards["agent_0"] == reward
     assert len(calls) == 6  # gymnasium's step ran for ours as well as for the plain env
     assert mamujoco._source_fingerprint(type(single.unwrapped), ["step"]) is not None
+    assert mamujoco._source_fingerprint(type(single.unwrapped), ["step", "a_method_gymnasium_removed"]) is None
 
 
 def test_lean_step_honours_a_patched_reward(monkeypatch):
