@@ -207,11 +207,11 @@ def main() -> None:
     make = functools.partial(mamujoco.parallel_env, "HalfCheetah", "3x2", 2)
     looped = LoopedParallelEnv([make] * args.copies)
     subprocess = SubprocessBatchedEnv([make] * args.copies, num_workers=args.workers)
-    tasks = [("HalfCheetah", "3x2")]
+    tasks = {("HalfCheetah", "3x2"): ours_3x2}  # (scenario, agent_conf) -> our env at obsk 2
     for task in args.extra_tasks:
         scenario, _, agent_conf = task.partition(":")
-        mamujoco.parallel_env(scenario, agent_conf, 2)  # raises a ValueError naming the choices if unknown
-        tasks.append((scenario, agent_conf))
+        # raises a ValueError naming the choices if unknown
+        tasks[(scenario, agent_conf)] = mamujoco.parallel_env(scenario, agent_conf, 2)
     single = {
         "gymnasium HalfCheetah-v5 (raw)": lambda: raw_gymnasium(args.seconds),
         "cleandpo 3x2 obsk 2": lambda: parallel_env_loop(ours_3x2, args.seconds),
@@ -227,8 +227,7 @@ def main() -> None:
             subprocess, args.seconds
         ),
     }
-    for scenario, agent_conf in tasks[1:]:
-        env = mamujoco.parallel_env(scenario, agent_conf, 2)
+    for (scenario, agent_conf), env in list(tasks.items())[1:]:
         single[f"gymnasium {scenario}-v5 (raw)"] = functools.partial(raw_gymnasium, args.seconds, scenario)
         single[f"cleandpo {scenario} {agent_conf} obsk 2"] = functools.partial(
             parallel_env_loop, env, args.seconds, scenario
@@ -240,13 +239,11 @@ def main() -> None:
             "(same trajectories, same moment); microseconds per joint step"
         )
         print(f"{'env':<34}{'us/step':>9}{'vs raw':>8}{'vs v1':>7}")
-        for scenario, agent_conf in tasks:
-            contenders = {f"cleandpo {scenario} {agent_conf} obsk 2": mamujoco.parallel_env(scenario, agent_conf, 2)}
+        for (scenario, agent_conf), env in tasks.items():
+            contenders = {f"cleandpo {scenario} {agent_conf} obsk 2": env}
             if scenario == "HalfCheetah":
-                contenders["cleandpo HalfCheetah 2x3 obsk 2"] = mamujoco.parallel_env("HalfCheetah", "2x3", 2)
-                contenders["mamujoco_v1 HalfCheetah 2x3 obsk 2"] = mamujoco_v1.parallel_env(
-                    "HalfCheetah", "2x3", agent_obsk=2
-                )
+                contenders["cleandpo HalfCheetah 2x3 obsk 2"] = ours_2x3
+                contenders["mamujoco_v1 HalfCheetah 2x3 obsk 2"] = ref_2x3
             costs = lockstep(scenario, contenders, args.lockstep_steps)
             raw_cost, v1_cost = next(iter(costs.values())), costs.get("mamujoco_v1 HalfCheetah 2x3 obsk 2")
             for name, cost in costs.items():
