@@ -170,6 +170,21 @@ def _update(script: str, seed: int = 0):
     return update
 
 
+def update_flop_per_step(script: str = "dpo_mpe") -> float:
+    """Floating-point operations of `script`'s default update per joint environment step (per sample, all agents).
+
+    Each agent's actor (obs -> h -> h -> actions) and critic (obs -> h -> h -> 1) cost their multiply-adds twice
+    (multiply and add) forward, and backward about twice the forward (gradients of weights and of activations), so
+    3x the forward in all, every epoch; elementwise work (ReLU, softmax, Adam) is left out. This is what bounds the
+    update: the steps per second it allows at a given rate of arithmetic.
+    """
+    args = _load(script).Args()
+    obs_size, num_actions, hidden = 22, 5, args.hidden_size  # simple spread at N = 5
+    actor = obs_size * hidden + hidden * hidden + hidden * num_actions
+    critic = obs_size * hidden + hidden * hidden + hidden
+    return 3 * 2 * args.num_agents * (actor + critic) * args.update_epochs
+
+
 def update_seconds_interleaved(repeats: int) -> dict[str, list[float]]:
     """Seconds per update of each script, the two alternating `repeats` times in this process on one thread."""
     torch.set_num_threads(1)
@@ -258,6 +273,13 @@ def main() -> None:
         f"DPO {np.median(seconds['dpo_mpe']):.3f} s, IPPO {np.median(seconds['ippo_mpe']):.3f} s per update "
         f"(median); DPO / IPPO {np.median(paired):.3f} (median of pairs, quartiles "
         f"{np.quantile(paired, 0.25):.3f} to {np.quantile(paired, 0.75):.3f}); load average {os.getloadavg()[0]:.1f}"
+    )
+    flop = update_flop_per_step()
+    defaults = _load("dpo_mpe").Args()
+    rate = flop * defaults.num_envs * defaults.num_steps / np.median(seconds["dpo_mpe"])
+    print(
+        f"update arithmetic: {flop / 1e6:.1f} MFLOP per joint step, done at {rate / 1e9:.0f} GFLOP/s here (1 thread); "
+        f"10,000 joint steps/s would need {flop * 1e4 / 1e9:.0f} GFLOP/s for the update alone"
     )
 
 
