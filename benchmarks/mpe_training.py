@@ -102,28 +102,17 @@ def _load(script: str):
     return module
 
 
-def _update(script: str, seed: int = 0):
-    """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
-    module = _load(script)
-    args = module.Args()
-    torch.manual_seed(seed)
-    num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
-    agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
+def make_update(module, args, agents, actor_optimizer, critic_optimizer):
+    """`update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)`: the update loop of the script `module`
+    (dpo_mpe or ippo_mpe, as imported by `_load`), written out as the scripts write it; `betas` is DPO's [beta1, beta2],
+    adapted in place, and ignored for IPPO. Keep it in step with the scripts' update loop if you change it."""
+    dpo = hasattr(module, "dpo_policy_loss")
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
-    b_obs = torch.randn(batch_size, num_agents, obs_size)
-    with torch.no_grad():
-        b_logprobs = agents.get_logprobs(b_obs)
-    b_actions = torch.distributions.Categorical(logits=b_logprobs).sample()
-    b_advantages, b_returns = torch.randn(batch_size, num_agents), torch.randn(batch_size, num_agents)
-    dpo = script.startswith("dpo")
-    betas = [torch.full((num_agents,), args.beta1_init), torch.full((num_agents,), args.beta2_init)] if dpo else []
 
-    def update() -> None:
+    def update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas) -> None:
         clipfracs = []
+        batch_size = b_obs.shape[0]
+        minibatch_size = batch_size // args.num_minibatches
         b_inds = np.arange(batch_size)
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
@@ -163,11 +152,32 @@ def _update(script: str, seed: int = 0):
             with torch.no_grad():
                 iteration_kl = module.categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
             module.check_finite("KL", iteration_kl, 0, 0)
-            for i in range(num_agents):  # the scripts read every agent's KL and betas for logging
+            for i in range(b_obs.shape[1]):  # the scripts read every agent's KL and betas for logging
                 _ = iteration_kl[i].item(), betas[0][i].item(), betas[1][i].item()
             betas[:] = module.adapt_betas(*betas, iteration_kl, args.d_target, args.delta, args.omega)
 
     return update
+
+
+def _update(script: str, seed: int = 0):
+    """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
+    module = _load(script)
+    args = module.Args()
+    torch.manual_seed(seed)
+    num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
+    batch_size = args.num_envs * args.num_steps
+    agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
+    actor_optimizer = torch.optim.Adam(agents.actor.parameters(), lr=args.learning_rate, eps=1e-5)
+    critic_optimizer = torch.optim.Adam(agents.critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    b_obs = torch.randn(batch_size, num_agents, obs_size)
+    with torch.no_grad():
+        b_logprobs = agents.get_logprobs(b_obs)
+    b_actions = torch.distributions.Categorical(logits=b_logprobs).sample()
+    b_advantages, b_returns = torch.randn(batch_size, num_agents), torch.randn(batch_size, num_agents)
+    dpo = script.startswith("dpo")
+    betas = [torch.full((num_agents,), args.beta1_init), torch.full((num_agents,), args.beta2_init)] if dpo else []
+    update = make_update(module, args, agents, actor_optimizer, critic_optimizer)
+    return lambda: update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)
 
 
 def update_flop_per_step(script: str = "dpo_mpe") -> float:
