@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -98,16 +99,57 @@ def run(
 def _load(script: str):
     spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[script] = module  # torch.compile looks the module's globals up by its name
     spec.loader.exec_module(module)
     return module
 
 
-def make_update(module, args, agents, actor_optimizer, critic_optimizer):
+def make_update(
+    module, args, agents, actor_optimizer, critic_optimizer, compiled: bool = False, bfloat16: bool = False
+):
     """`update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)`: the update loop of the script `module`
     (dpo_mpe or ippo_mpe, as imported by `_load`), written out as the scripts write it; `betas` is DPO's [beta1, beta2],
-    adapted in place, and ignored for IPPO. Keep it in step with the scripts' update loop if you change it."""
+    adapted in place, and ignored for IPPO. Keep it in step with the scripts' update loop if you change it.
+
+    `compiled` runs each minibatch's forward pass and losses, and the gradient clipping and Adam step, through
+    `torch.compile`; `bfloat16` runs the forward pass and losses under bfloat16 autocast. Both are what
+    benchmarks/mpe_update.py measures; the scripts do neither."""
     dpo = hasattr(module, "dpo_policy_loss")
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
+
+    def minibatch_loss(mb_obs, mb_old_logprobs, mb_actions, mb_advantages, mb_returns, betas):
+        new_logprobs = agents.get_logprobs(mb_obs)
+        newvalue = agents.get_value(mb_obs)
+        logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
+        ratio = logratio.exp()
+        entropy = -(new_logprobs.exp() * new_logprobs).sum(-1)
+        with torch.no_grad():
+            approx_kl = ((ratio - 1) - logratio).mean()
+            clipfrac = None if dpo else ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+            if not dpo:
+                _mb_kl = module.categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
+        if args.norm_adv:
+            mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
+        if dpo:
+            kl = module.categorical_kl(mb_old_logprobs, new_logprobs)
+            pg_loss, _mb_kl = module.dpo_policy_loss(ratio, mb_advantages, kl, *betas)
+        else:
+            pg_loss = module.ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
+        v_loss = 0.5 * ((newvalue - mb_returns) ** 2).mean(0)
+        loss = (pg_loss - args.ent_coef * entropy.mean(0)).sum() + v_loss.sum()
+        return loss, approx_kl, clipfrac
+
+    def clip_and_step():
+        norms = (
+            module.clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
+            module.clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
+        )
+        actor_optimizer.step()
+        critic_optimizer.step()
+        return norms
+
+    if compiled:
+        minibatch_loss, clip_and_step = torch.compile(minibatch_loss), torch.compile(clip_and_step)
 
     def update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas) -> None:
         clipfracs = []
@@ -118,36 +160,24 @@ def make_update(module, args, agents, actor_optimizer, critic_optimizer):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
                 mb_inds = b_inds[start : start + minibatch_size]
-                new_logprobs = agents.get_logprobs(b_obs[mb_inds])
-                newvalue = agents.get_value(b_obs[mb_inds])
-                mb_old_logprobs = b_logprobs[mb_inds]
-                mb_actions = b_actions[mb_inds].unsqueeze(-1)
-                logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
-                ratio = logratio.exp()
-                entropy = -(new_logprobs.exp() * new_logprobs).sum(-1)
-                with torch.no_grad():
-                    _approx_kl = ((ratio - 1) - logratio).mean()
-                    if not dpo:
-                        clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                        _mb_kl = module.categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
-                mb_advantages = b_advantages[mb_inds]
-                if args.norm_adv:
-                    mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
-                if dpo:
-                    kl = module.categorical_kl(mb_old_logprobs, new_logprobs)
-                    pg_loss, _mb_kl = module.dpo_policy_loss(ratio, mb_advantages, kl, *betas)
-                else:
-                    pg_loss = module.ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
-                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
-                loss = (pg_loss - args.ent_coef * entropy.mean(0)).sum() + v_loss.sum()
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bfloat16):
+                    loss, _approx_kl, clipfrac = minibatch_loss(
+                        b_obs[mb_inds],
+                        b_logprobs[mb_inds],
+                        b_actions[mb_inds].unsqueeze(-1),
+                        b_advantages[mb_inds],
+                        b_returns[mb_inds],
+                        betas,
+                    )
+                if not dpo:
+                    clipfracs.append(clipfrac.item())
                 module.check_finite("loss", loss, 0, 0)
                 actor_optimizer.zero_grad()
                 critic_optimizer.zero_grad()
                 loss.backward()
-                module.check_finite("actor", module.clip_grad_norm_per_agent(actor_params, args.max_grad_norm), 0, 0)
-                module.check_finite("critic", module.clip_grad_norm_per_agent(critic_params, args.max_grad_norm), 0, 0)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                actor_norm, critic_norm = clip_and_step()
+                module.check_finite("actor", actor_norm, 0, 0)
+                module.check_finite("critic", critic_norm, 0, 0)
         if dpo:
             with torch.no_grad():
                 iteration_kl = module.categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
@@ -159,7 +189,7 @@ def make_update(module, args, agents, actor_optimizer, critic_optimizer):
     return update
 
 
-def _update(script: str, seed: int = 0):
+def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool = False):
     """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
     module = _load(script)
     args = module.Args()
@@ -176,7 +206,7 @@ def _update(script: str, seed: int = 0):
     b_advantages, b_returns = torch.randn(batch_size, num_agents), torch.randn(batch_size, num_agents)
     dpo = script.startswith("dpo")
     betas = [torch.full((num_agents,), args.beta1_init), torch.full((num_agents,), args.beta2_init)] if dpo else []
-    update = make_update(module, args, agents, actor_optimizer, critic_optimizer)
+    update = make_update(module, args, agents, actor_optimizer, critic_optimizer, compiled, bfloat16)
     return lambda: update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)
 
 
@@ -195,17 +225,20 @@ def update_flop_per_step(script: str = "dpo_mpe") -> float:
     return 3 * 2 * args.num_agents * (actor + critic) * args.update_epochs
 
 
-def update_seconds_interleaved(repeats: int) -> dict[str, list[float]]:
-    """Seconds per update of each script, the two alternating `repeats` times in this process on one thread."""
-    torch.set_num_threads(1)
-    updates = {script: _update(script) for script in SCRIPTS}
-    seconds: dict[str, list[float]] = {script: [] for script in SCRIPTS}
-    for repeat in range(repeats + 1):
-        for script in SCRIPTS if repeat % 2 == 0 else SCRIPTS[::-1]:
+def update_seconds_interleaved(
+    updates: dict[str, Callable[[], None]], repeats: int, threads: int = 1
+) -> dict[str, list[float]]:
+    """Seconds per call of each update, all alternating (order reversed every other time) `repeats` times on
+    `threads` threads, after two warm-up passes (torch.compile recompiles once the optimisers hold their state)."""
+    torch.set_num_threads(threads)
+    names = list(updates)
+    seconds: dict[str, list[float]] = {name: [] for name in names}
+    for repeat in range(repeats + 2):
+        for name in names if repeat % 2 == 0 else names[::-1]:
             start = time.perf_counter()
-            updates[script]()
-            if repeat > 0:  # the first pass warms up
-                seconds[script].append(time.perf_counter() - start)
+            updates[name]()
+            if repeat > 1:
+                seconds[name].append(time.perf_counter() - start)
     return seconds
 
 
@@ -276,7 +309,7 @@ def main() -> None:
         f"(median of rounds; each round: {', '.join(f'{r:.3f}' for r in ratios)})"
     )
 
-    seconds = update_seconds_interleaved(args.update_repeats)
+    seconds = update_seconds_interleaved({script: _update(script) for script in SCRIPTS}, args.update_repeats)
     paired = [d / i for d, i in zip(seconds["dpo_mpe"], seconds["ippo_mpe"], strict=True)]
     print(
         f"update alone, in process, interleaved {args.update_repeats} times: "
