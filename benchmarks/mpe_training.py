@@ -37,10 +37,13 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch import Tensor
 
 ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_mpe", "ippo_mpe")
@@ -96,7 +99,7 @@ def run(
     return results
 
 
-def _load(script: str):
+def _load(script: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(script, ALGOS / f"{script}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[script] = module  # torch.compile looks the module's globals up by its name
@@ -105,8 +108,14 @@ def _load(script: str):
 
 
 def make_update(
-    module, args, agents, actor_optimizer, critic_optimizer, compiled: bool = False, bfloat16: bool = False
-):
+    module: ModuleType,
+    args: Any,
+    agents: torch.nn.Module,
+    actor_optimizer: torch.optim.Optimizer,
+    critic_optimizer: torch.optim.Optimizer,
+    compiled: bool = False,
+    bfloat16: bool = False,
+) -> Callable[..., None]:
     """`update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)`: the update loop of the script `module`
     (dpo_mpe or ippo_mpe, as imported by `_load`), written out as the scripts write it; `betas` is DPO's [beta1, beta2],
     adapted in place, and ignored for IPPO. Keep it in step with the scripts' update loop if you change it.
@@ -117,7 +126,14 @@ def make_update(
     dpo = hasattr(module, "dpo_policy_loss")
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
 
-    def minibatch_loss(mb_obs, mb_old_logprobs, mb_actions, mb_advantages, mb_returns, betas):
+    def minibatch_loss(
+        mb_obs: Tensor,
+        mb_old_logprobs: Tensor,
+        mb_actions: Tensor,
+        mb_advantages: Tensor,
+        mb_returns: Tensor,
+        betas: list[Tensor],
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
         new_logprobs = agents.get_logprobs(mb_obs)
         newvalue = agents.get_value(mb_obs)
         logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
@@ -139,7 +155,7 @@ def make_update(
         loss = (pg_loss - args.ent_coef * entropy.mean(0)).sum() + v_loss.sum()
         return loss, approx_kl, clipfrac
 
-    def clip_and_step():
+    def clip_and_step() -> tuple[Tensor, Tensor]:
         norms = (
             module.clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
             module.clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
@@ -151,7 +167,14 @@ def make_update(
     if compiled:
         minibatch_loss, clip_and_step = torch.compile(minibatch_loss), torch.compile(clip_and_step)
 
-    def update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas) -> None:
+    def update(
+        b_obs: Tensor,
+        b_logprobs: Tensor,
+        b_actions: Tensor,
+        b_advantages: Tensor,
+        b_returns: Tensor,
+        betas: list[Tensor],
+    ) -> None:
         clipfracs = []
         batch_size = b_obs.shape[0]
         minibatch_size = batch_size // args.num_minibatches
@@ -189,7 +212,7 @@ def make_update(
     return update
 
 
-def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool = False):
+def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool = False) -> Callable[[], None]:
     """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
     module = _load(script)
     args = module.Args()
