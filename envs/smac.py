@@ -12,7 +12,8 @@ Two backends give the same interface:
 The contract (both backends; docs/envs/smac.md has the full text):
 
 - agents ``agent_0 .. agent_{n-1}`` (the allied units); observations float32 ``(obs_dim,)`` per agent;
-- per-agent info ``action_mask`` (bool, ``(n_actions,)``) and ``alive`` describing the returned observation;
+- per-agent info ``action_mask`` (int8 0/1, ``(n_actions,)``, the PettingZoo/Gymnasium convention that
+  ``action_space(a).sample(mask=...)`` takes) and ``alive`` describing the returned observation;
 - per-env info ``battle_won``: the episode ended with every enemy dead and an ally alive;
 - per-agent info ``final_alive`` (steps only): who was alive after the step, which VectorEnv keeps for a finished
   copy when it replaces ``alive`` with the next episode's;
@@ -219,7 +220,7 @@ class SMACEnvBase(BatchedEnv):
 
     def _infos(self, battle_won: np.ndarray) -> dict[str, Any]:
         return {
-            "action_mask": {a: self._mask[:, i].copy() for i, a in enumerate(self.possible_agents)},
+            "action_mask": {a: self._mask[:, i].astype(np.int8) for i, a in enumerate(self.possible_agents)},
             "alive": {a: self._alive[:, i].copy() for i, a in enumerate(self.possible_agents)},
             "battle_won": battle_won,
         }
