@@ -1,7 +1,7 @@
 """Training throughput of algos/ippo_mpe.py against the same IPPO over mpe2, side by side (docs/results/mpe.md).
 
 The MPE issue's yardstick is "a CleanRL-style IPPO loop over mpe2 manages about 2,500 joint steps/s". The baseline here
-is that loop: CleanRL's structure (rollout, GAE, update epochs), with `num_envs` mpe2 `simple_spread_v3` ParallelEnvs
+is that loop: CleanRL's structure (rollout, GAE, update epochs), with `num_envs` mpe2 `simple_spread_v4` ParallelEnvs
 (5 agents, discrete moves, 25 steps) stepped one after another in Python and reset when their episode ends, as
 gymnasium's SyncVectorEnv does for CleanRL. Its networks, optimisers and update are ippo_mpe.py's own (imported from
 the script; the update loop is `mpe_training.make_update`), so only the environment side differs: mpe2 and a Python
@@ -38,7 +38,7 @@ NUM_AGENTS = 5
 
 def mpe2_ippo(total_timesteps: int, extra: str, seed: int) -> dict[str, float]:
     """Train IPPO over mpe2 for `total_timesteps` joint steps; joint steps/s and median rollout / update seconds."""
-    from mpe2 import simple_spread_v3
+    from mpe2 import simple_spread_v4
 
     module = _load("ippo_mpe")
     overrides = shlex.split(extra)
@@ -53,7 +53,7 @@ def mpe2_ippo(total_timesteps: int, extra: str, seed: int) -> dict[str, float]:
     np.random.seed(seed)
 
     envs = [
-        simple_spread_v3.parallel_env(N=NUM_AGENTS, max_cycles=args.episode_length, continuous_actions=False)
+        simple_spread_v4.parallel_env(N=NUM_AGENTS, max_cycles=args.episode_length, continuous_actions=False)
         for _ in range(args.num_envs)
     ]
     agent_ids = envs[0].possible_agents

@@ -1,4 +1,4 @@
-"""Joint steps per second of our batched simple_spread against mpe2's simple_spread_v3, side by side (docs/envs/mpe.md).
+"""Joint steps per second of our batched simple_spread against mpe2's simple_spread_v4, side by side (docs/envs/mpe.md).
 
 Both run 5 agents with uniformly random discrete moves and reset at the end of every 25-step episode. Ours is stepped
 through `cleandpo.vector.VectorEnv` (action validation, auto-reset, episode statistics: the path a training script
@@ -36,9 +36,9 @@ def ours_steps_per_second(num_envs: int, seconds: float, seed: int = 0) -> float
 
 
 def mpe2_steps_per_second(seconds: float, seed: int = 0) -> float:
-    from mpe2 import simple_spread_v3
+    from mpe2 import simple_spread_v4
 
-    env = simple_spread_v3.parallel_env(N=NUM_AGENTS, max_cycles=25, continuous_actions=False)
+    env = simple_spread_v4.parallel_env(N=NUM_AGENTS, max_cycles=25, continuous_actions=False)
     env.reset(seed=seed)
     rng = np.random.default_rng(seed)
     steps = 0
@@ -72,7 +72,7 @@ def main() -> None:
     median = {name: float(np.median(values)) for name, values in results.items()}
     print(f"simple_spread, {NUM_AGENTS} agents, random moves; joint steps/s (median of {args.rounds} rounds)")
     print(f"{'env':<34}{'steps/s':>14}{'vs mpe2':>10}")
-    print(f"{'mpe2 simple_spread_v3 (1 copy)':<34}{median['mpe2']:>14,.0f}{1.0:>9.1f}x")
+    print(f"{'mpe2 simple_spread_v4 (1 copy)':<34}{median['mpe2']:>14,.0f}{1.0:>9.1f}x")
     for n in args.copies:
         value = median[f"ours@{n}"]
         print(f"{f'cleandpo batched ({n} copies)':<34}{value:>14,.0f}{value / median['mpe2']:>9.1f}x")

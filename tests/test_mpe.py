@@ -8,7 +8,7 @@ import itertools
 import matplotlib
 import numpy as np
 import pytest
-from mpe2 import simple_formation_v1, simple_line_v1, simple_spread_v3
+from mpe2 import simple_formation_v2, simple_line_v2, simple_spread_v4
 from pettingzoo.test import parallel_api_test
 from scipy.optimize import linear_sum_assignment
 
@@ -144,7 +144,7 @@ def test_trajectory_matches_mpe2_one_step_later():
     position before the velocity); this also pins the action order and force."""
     ours = mpe.batched_env("simple_spread", num_envs=1, num_agents=2)
     ours.reset(seed=0)
-    theirs = simple_spread_v3.parallel_env(N=2, continuous_actions=False)
+    theirs = simple_spread_v4.parallel_env(N=2, continuous_actions=False)
     theirs.reset(seed=0)
     start = np.array([[-6.0, 0.5], [6.0, -0.5]])
     ours.positions[0] = start
@@ -162,7 +162,7 @@ def test_trajectory_matches_mpe2_one_step_later():
 
 
 def test_contact_forces_match_mpe2():
-    theirs = simple_spread_v3.raw_env(N=2, continuous_actions=False)
+    theirs = simple_spread_v4.raw_env(N=2, continuous_actions=False)
     theirs.reset(seed=0)
     world = theirs.world
     for agent in world.agents:
@@ -213,7 +213,7 @@ class ReplayGenerator:
 @pytest.mark.parametrize("num_agents", [2, 5])
 def test_line_geometry_matches_mpe2_reset(num_agents):
     """Landmark 1 (the 5-degree rotation search) and the target points from the same random draws."""
-    raw = simple_line_v1.raw_env(N=num_agents)
+    raw = simple_line_v2.raw_env(N=num_agents)
     rng = np.random.default_rng(3)
     rotated = 0
     for _ in range(100):
@@ -244,7 +244,7 @@ def test_line_reset_invariants():
 
 
 def test_line_matching_matches_mpe2():
-    raw = simple_line_v1.raw_env(N=5)
+    raw = simple_line_v2.raw_env(N=5)
     env = mpe.batched_env("line_control", num_envs=1)
     env.reset(seed=0)
     rng = np.random.default_rng(5)
@@ -271,7 +271,7 @@ def test_circle_targets_and_matching_match_mpe2(monkeypatch):
         return linear_sum_assignment(cost)
 
     monkeypatch.setattr(formation, "linear_sum_assignment", spy)
-    raw = simple_formation_v1.raw_env(N=5)
+    raw = simple_formation_v2.raw_env(N=5)
     env = mpe.batched_env("circle_control", num_envs=1)
     env.reset(seed=0)
     for seed in range(30):

@@ -67,14 +67,33 @@ def batch_8m():
 
 @needs_jaxmarl
 def test_parallel_api(view_2s3z):
-    # PettingZoo's test samples actions without masks; SMAX itself tolerates forbidden ones (an out-of-range attack
-    # does nothing), so the check is switched off for this test only
-    view_2s3z.batched.check_action_mask = False
-    try:
-        parallel_api_test(view_2s3z, num_cycles=300)
-    finally:
-        view_2s3z.batched.check_action_mask = True
+    # PettingZoo's test (1.25 and later) samples with `infos[agent]["action_mask"]`, so the env's own check stays on:
+    # a forbidden action would raise
+    assert view_2s3z.batched.check_action_mask
+    parallel_api_test(view_2s3z, num_cycles=300)
     assert view_2s3z.backend == "smax"
+
+
+def sample_whole_episode(env) -> int:
+    """Play one episode of a ParallelEnv with `action_space(a).sample(mask=infos[a]["action_mask"])` for every agent,
+    as a PettingZoo user would; returns its length. The env's own mask check raises on any forbidden action."""
+    _, infos = env.reset(seed=0)
+    for agent in env.agents:
+        env.action_space(agent).seed(0)
+    for length in range(1, 10_000):
+        for agent in env.agents:
+            mask = infos[agent]["action_mask"]
+            assert mask.dtype == np.int8 and mask.shape == (env.action_space(agent).n,), (mask.dtype, mask.shape)
+        actions = {a: env.action_space(a).sample(mask=infos[a]["action_mask"]) for a in env.agents}
+        _, _, terms, truncs, infos = env.step(actions)
+        if all(terms[a] or truncs[a] for a in terms):
+            return length
+    raise AssertionError("the episode never ended")
+
+
+@needs_jaxmarl
+def test_masked_sampling_through_a_whole_smax_episode(view_2s3z):
+    assert sample_whole_episode(view_2s3z) >= 1
 
 
 @needs_jaxmarl
@@ -95,7 +114,7 @@ def test_spaces_shapes_dtypes(request, fixture, allies, enemies):
             assert obs[agent].shape == (env.num_envs, env.obs_dim) and obs[agent].dtype == np.float32
             assert all(space.contains(row) for row in obs[agent]), "observation outside its declared Box"
             mask = infos["action_mask"][agent]
-            assert mask.shape == (env.num_envs, env.action_space(agent).n) and mask.dtype == bool
+            assert mask.shape == (env.num_envs, env.action_space(agent).n) and mask.dtype == np.int8
             assert mask.any(axis=1).all(), "every agent must have at least one allowed action"
             assert infos["alive"][agent].shape == (env.num_envs,) and infos["alive"][agent].dtype == bool
         state = env.state()
@@ -632,6 +651,10 @@ def test_sc2_contract_against_scripted_game(fake_sc2, capsys):
     assert [game.seed_value for game in fake_sc2.INSTANCES[-2:]] == seeds_before, "copy seeds derive from the seed"
     assert all(game.closed for game in fake_sc2.INSTANCES[:2]), "reseeding restarts each copy's game"
     env.close()
+
+
+def test_masked_sampling_through_a_whole_sc2_episode(fake_sc2):
+    assert sample_whole_episode(smac.parallel_env("2s3z", backend="sc2")) >= 1
 
 
 def test_sc2_episode_limit_override_and_option_errors(fake_sc2):
