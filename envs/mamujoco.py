@@ -11,9 +11,6 @@ little more than a step of the underlying Gymnasium environment. Docs: docs/envs
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import inspect
 import math
 import os
 import sys
@@ -83,8 +80,13 @@ class MaMuJoCoEnv(ParallelEnv):
         observation_mode: "obsk" (default, the paper's decentralised view) or "full_state" (every agent sees the
             v5 observation, as in the DPO authors' code and the published MaMuJoCo baselines).
         render_mode: None, "human", "rgb_array" or "depth_array"; on headless Linux with MUJOCO_GL unset, the
-            offscreen modes select MUJOCO_GL=egl.
+            offscreen modes select MUJOCO_GL=egl, and "human" (a window) raises a RuntimeError.
         gym_kwargs: passed to `gymnasium.make` (e.g. ``max_episode_steps``, ``ctrl_cost_weight``).
+
+    `gym_env` is the bare v5 env (``gymnasium.make(...).unwrapped``): the time limit is kept here, in the public
+    `elapsed_steps` and `max_episode_steps` (the registered 1000 unless ``max_episode_steps`` is given), with
+    TimeLimit's rule (truncated once elapsed_steps >= max_episode_steps), so a step makes no wrapper calls and a
+    checkpoint restores the count without touching a wrapper's private field.
 
     Local actions are clipped to the action bounds before the v5 step, so the v5 control cost is that of the
     clipped action (MuJoCo clamps the controls to the same bounds, so the physics does not change).
@@ -123,12 +125,24 @@ class MaMuJoCoEnv(ParallelEnv):
         self.local_categories = _check_local_categories(local_categories, scenario, spec, self.agent_obsk)
         self.global_categories = _check_global_categories(global_categories)
 
+        max_episode_steps = gym_kwargs.get("max_episode_steps")
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer)
+        ):
+            raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {max_episode_steps!r}")
+        if max_episode_steps is not None and max_episode_steps < 1 and max_episode_steps != -1:
+            raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {max_episode_steps!r}")
+        if render_mode == "human":
+            _check_display()
         if render_mode in ("rgb_array", "depth_array"):
             _select_headless_gl()
         self.render_mode = render_mode
         self._gym_kwargs = dict(gym_kwargs)
-        self.gym_env = gymnasium.make(f"{scenario}-v5", render_mode=render_mode, **gym_kwargs)
-        model = self.gym_env.unwrapped.model
+        wrapped = gymnasium.make(f"{scenario}-v5", render_mode=render_mode, **gym_kwargs)
+        self.max_episode_steps: int | None = wrapped.spec.max_episode_steps if max_episode_steps != -1 else None
+        self.elapsed_steps = 0
+        self.gym_env = wrapped.unwrapped
+        model = self.gym_env.model
         self.metadata = {**type(self).metadata, "render_fps": self.gym_env.metadata.get("render_fps")}
 
         partition = spec.partitions[agent_conf]
@@ -151,7 +165,6 @@ class MaMuJoCoEnv(ParallelEnv):
             ids = [joint_info[joint][0] for joint in joints]
             self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
             self._action_shapes.append((len(ids),))
-        self._action_checks = list(zip(self.possible_agents, self._action_shapes, strict=True))
         self._all_false = dict.fromkeys(self.possible_agents, False)
 
         self.state_space = self.gym_env.observation_space
@@ -166,16 +179,12 @@ class MaMuJoCoEnv(ParallelEnv):
             shape = (len(self._labels[agent]),)
             self._observation_spaces[agent] = gymnasium.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
         self._state: np.ndarray | None = None
-        self._time_limit, self._pass_through = _wrapper_roles(self.gym_env)
-        self._lean_step = _LeanV5Step.for_env(self.gym_env.unwrapped)
-        self._v5_step = self.gym_env.unwrapped.step if self._lean_step is None else self._lean_step
-        self._direct = False  # whether `step` may call the v5 env itself (see `_can_step_directly`)
 
     # --- construction of the observation gather -------------------------------------------------------------------
 
     def _build_gather(self, spec: Scenario, joint_info: dict[str, tuple[int, int, int]]) -> None:
         """List what every agent observes, in mamujoco_v1's order, and index it into one source vector."""
-        nbody = self.gym_env.unwrapped.model.nbody
+        nbody = self.gym_env.model.nbody
         elements: list[tuple[str, int]] = []  # (MuJoCo data array, flat element) of every agent, concatenated
         self._obs_slices: list[tuple[str, int, int]] = []
         for agent, own in self.agent_joints.items():
@@ -214,12 +223,12 @@ class MaMuJoCoEnv(ParallelEnv):
         and its clipping of velocities and contact forces is the one we want); otherwise it is a concatenation of the
         MuJoCo data arrays the agents read, clipped as the v5 observation would clip them.
         """
-        blocks = _state_blocks(self.gym_env.unwrapped, self.state_space.shape[0])
+        blocks = _state_blocks(self.gym_env, self.state_space.shape[0])
         if all(name in blocks and element >= blocks[name][1] for name, element in elements):
             self._source_names: list[str] = []
             self._clips: list[tuple[int, int, float, float]] = []
             return np.asarray([blocks[name][0] + element - blocks[name][1] for name, element in elements], np.intp)
-        data = self.gym_env.unwrapped.data
+        data = self.gym_env.data
         used = {name for name, _ in elements}
         self._source_names = [name for name in _SOURCE_ORDER if name in used]
         offsets, start = {}, 0
@@ -239,7 +248,7 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def _bind_sources(self) -> None:
         """Cache flat views of the MuJoCo data arrays (they alias MuJoCo's memory, so they stay current)."""
-        data = self.gym_env.unwrapped.data
+        data = self.gym_env.data
         self._sources = []
         for name in self._source_names:
             array = getattr(data, name)
@@ -268,8 +277,7 @@ class MaMuJoCoEnv(ParallelEnv):
     def _after_reset(self, state: np.ndarray) -> None:
         if self.observation_mode == "obsk" and self._source_names:
             self._bind_sources()  # in case the gymnasium env replaced its MjData
-        if self._lean_step is not None:
-            self._lean_step.bind()  # likewise, and a changed timestep or frame skip
+        self.elapsed_steps = 0
         self._state = state
         self.agents = list(self.possible_agents)
 
@@ -299,73 +307,37 @@ class MaMuJoCoEnv(ParallelEnv):
         """
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
-        if self._direct:
-            # Gymnasium's wrappers here only pass the step through, but for the TimeLimit's count, kept here exactly
-            # as TimeLimit.step keeps it; this saves their per-step calls (about 4% of a HalfCheetah step)
-            state, reward, terminated, truncated, info = self._v5_step(action)
-            limit = self._time_limit
-            limit._elapsed_steps += 1
-            if limit._elapsed_steps >= limit._max_episode_steps:
-                truncated = True
-        else:
-            state, reward, terminated, truncated, info = self.gym_env.step(action)
-            self._direct = self._can_step_directly()
+        state, reward, terminated, _, info = self.gym_env.step(action)  # the bare v5 env never truncates
+        self.elapsed_steps += 1
+        truncated = self.max_episode_steps is not None and self.elapsed_steps >= self.max_episode_steps
         self._state = state
         terminated, truncated = bool(terminated), bool(truncated)
         if terminated or truncated:
             self.agents = []
         return state, float(reward), terminated, truncated, info
 
-    def _can_step_directly(self) -> bool:
-        """True when every wrapper around the v5 env is one that, from now on, only passes steps through.
-
-        Gymnasium's PassiveEnvChecker checks the first step only, OrderEnforcing only whether reset was called (it
-        was, since agents are live), and TimeLimit counts steps; any other wrapper keeps the wrapped path.
-        """
-        if self._time_limit is None or self._pass_through is None:
-            return False
-        return all(getattr(w, "checked_step", True) and getattr(w, "_has_reset", True) for w in self._pass_through)
-
     def global_action(self, actions: dict[str, Any]) -> np.ndarray:
         """The v5 action (float64, actuator order, clipped to the bounds) that the agents' local actions make up.
 
         Raises ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries.
         """
-        try:  # the common case in few numpy calls; anything unusual takes the checking path below
-            parts = []
-            for agent, shape in self._action_checks:
-                part = actions[agent]
-                if part.shape != shape or part.dtype.kind != "f":
-                    raise _Unusual
-                parts.append(part)
-            if len(actions) != len(parts):
-                raise _Unusual
-            flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
-            # NaN and inf propagate through one dot product (beyond 1e154 it overflows: the checking path decides)
-            if not math.isfinite(flat.dot(flat)):
-                raise _Unusual
-        except (KeyError, TypeError, AttributeError, _Unusual):
-            flat = self._checked_action(actions)
-        if self._to_actuator is not None:
-            flat = flat[self._to_actuator]
-        return flat.clip(self._low, self._high, out=flat)  # flat is a fresh array here, so it is clipped in place
-
-    def _checked_action(self, actions: dict[str, Any]) -> np.ndarray:
-        """Validate every agent's action with a message naming the problem; return them concatenated."""
         if not isinstance(actions, dict) or actions.keys() != set(self.possible_agents):
-            given = sorted(actions) if isinstance(actions, dict) else actions
+            given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
             raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
-        parts = []
-        for agent, shape in zip(self.possible_agents, self._action_shapes, strict=True):
-            action = np.asarray(actions[agent])
+        parts = [np.asarray(actions[agent]) for agent in self.possible_agents]
+        for agent, action, shape in zip(self.possible_agents, parts, self._action_shapes, strict=True):
             if action.shape != shape:
                 raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {shape}")
             if action.dtype.kind != "f":
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
-            if not np.isfinite(action).all():
-                raise ValueError(f"action of {agent!r} contains NaN or inf: {action}")
-            parts.append(action)
-        return np.concatenate(parts, dtype=np.float64)
+        flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
+        # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
+        if not math.isfinite(flat.dot(flat)) and not np.isfinite(flat).all():
+            bad = next(a for a, part in zip(self.possible_agents, parts, strict=True) if not np.isfinite(part).all())
+            raise ValueError(f"action of {bad!r} contains NaN or inf: {actions[bad]}")
+        if self._to_actuator is not None:
+            flat = flat[self._to_actuator]
+        return flat.clip(self._low, self._high, out=flat)  # flat is a fresh array here, so it is clipped in place
 
     def _observe(self, state: np.ndarray) -> dict[str, np.ndarray]:
         if self.observation_mode == "full_state":
@@ -396,7 +368,7 @@ class MaMuJoCoEnv(ParallelEnv):
         simulates (see `_STEP_READS`); the time limit's step count; the v5 env's random generator (reset noise); the
         live agents and the last global state.
         """
-        unwrapped = self.gym_env.unwrapped
+        unwrapped = self.gym_env
         rng = unwrapped._np_random  # the private field: the public property would create a generator if none exists
         return {
             "scenario": self.scenario,
@@ -405,8 +377,7 @@ class MaMuJoCoEnv(ParallelEnv):
                 name: _get_mujoco_state(unwrapped.model, unwrapped.data, bit) for name, bit in _mujoco_components()
             },
             "kinematics": {name: getattr(unwrapped.data, name).copy() for name in _STEP_READS},
-            "elapsed_steps": _wrapper_attribute(self.gym_env, "_elapsed_steps"),
-            "has_reset": _wrapper_attribute(self.gym_env, "_has_reset"),
+            "elapsed_steps": self.elapsed_steps,
             "np_random": None if rng is None else rng.bit_generator.state,
             "np_random_seed": unwrapped._np_random_seed,
             "agents": list(self.agents),
@@ -414,156 +385,72 @@ class MaMuJoCoEnv(ParallelEnv):
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what `get_state` returned, from this task (scenario and agent_conf must match)."""
-        if (
-            not isinstance(state, dict)
-            or not {"scenario", "agent_conf", "mujoco", "kinematics", "agents"} <= state.keys()
-        ):
-            raise ValueError(f"not a MaMuJoCoEnv state (a dict from get_state()): {type(state).__name__}")
+        """Restore what `get_state` returned, from this task (scenario and agent_conf must match).
+
+        Everything is checked before anything is changed, so a state that does not fit leaves the env as it was.
+        """
+        required = {"scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state"}
+        if not isinstance(state, dict) or not required <= state.keys():
+            missing = sorted(required - state.keys()) if isinstance(state, dict) else sorted(required)
+            raise ValueError(
+                f"not a MaMuJoCoEnv state (a dict from get_state()): a {type(state).__name__} lacking {missing}"
+            )
         if (state["scenario"], state["agent_conf"]) != (self.scenario, self.agent_conf):
             raise ValueError(
                 f"the state is of {state['scenario']} {state['agent_conf']}; "
                 f"this env is {self.scenario} {self.agent_conf}"
             )
-        unknown = sorted(set(state["agents"]) - set(self.possible_agents))
-        if unknown:
-            raise ValueError(f"the state's agents {unknown} are not agents of this env {self.possible_agents}")
-        unwrapped = self.gym_env.unwrapped
-        model, data = unwrapped.model, unwrapped.data
+        if not isinstance(state["agents"], list | tuple) or not all(agent in self.possible_agents for agent in state["agents"]):
+            raise ValueError(
+                f"the state's agents {state['agents']!r} are not agents of this env: {self.possible_agents}"
+            )
+        steps = state["elapsed_steps"]
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
+            raise ValueError(f"the state's elapsed_steps must be an integer >= 0, got {steps!r}")
+        if not isinstance(state["mujoco"], dict) or not isinstance(state["kinematics"], dict):
+            raise ValueError("the state's 'mujoco' and 'kinematics' entries must be dicts of arrays (from get_state())")
+        model, data = self.gym_env.model, self.gym_env.data
         components = dict(_mujoco_components())
-        for name, bit in components.items():
-            size = mujoco.mj_stateSize(model, bit)
-            if name not in state["mujoco"] and size:
-                raise ValueError(f"the state lacks MuJoCo's {name!r} component (saved by another MuJoCo version?)")
-            if name in state["mujoco"] and np.shape(state["mujoco"][name]) != (size,):
-                raise ValueError(
-                    f"MuJoCo state component {name!r} has shape {np.shape(state['mujoco'][name])}; this model needs "
-                    f"({size},)"
-                )
-        for name in _STEP_READS:
-            expected = getattr(data, name).shape
-            if np.shape(state["kinematics"].get(name)) != expected:
-                raise ValueError(
-                    f"saved body poses {name!r} have shape {np.shape(state['kinematics'].get(name))}; "
-                    f"this model needs {expected}"
-                )
-        for name, values in state["mujoco"].items():
+        for name in state["mujoco"]:
             if name not in components:
                 raise ValueError(f"unknown MuJoCo state component {name!r}; this MuJoCo has {list(components)}")
-            mujoco.mj_setState(model, data, np.asarray(values, dtype=np.float64), components[name])
+        arrays = {}
+        for name, bit in components.items():
+            size = mujoco.mj_stateSize(model, bit)
+            if name not in state["mujoco"]:
+                if size:
+                    raise ValueError(f"the state lacks MuJoCo's {name!r} component (saved by another MuJoCo version?)")
+                continue
+            arrays[name] = _finite_array(state["mujoco"][name], (size,), f"MuJoCo state component {name!r}")
+        poses = {
+            name: _finite_array(state["kinematics"].get(name), getattr(data, name).shape, f"saved body poses {name!r}")
+            for name in _STEP_READS
+        }
+        rng = None
+        if state["np_random"] is not None:
+            try:
+                rng = np.random.Generator(getattr(np.random, state["np_random"]["bit_generator"])())
+                rng.bit_generator.state = state["np_random"]
+            except (TypeError, KeyError, AttributeError, ValueError) as error:
+                raise ValueError(f"the state's np_random is not a numpy generator state: {error}") from error
+        saved_obs = None if state["state"] is None else _finite_array(state["state"], self.state_space.shape, "state")
+
+        for name, values in arrays.items():
+            mujoco.mj_setState(model, data, values, components[name])
         mujoco.mj_forward(model, data)  # derived quantities of the restored state, e.g. for rendering
-        for name in _STEP_READS:
-            getattr(data, name)[:] = state["kinematics"][name]
-        _set_wrapper_attribute(self.gym_env, "_elapsed_steps", state["elapsed_steps"])
-        _set_wrapper_attribute(self.gym_env, "_has_reset", state["has_reset"])
-        if state["np_random"] is None:
-            unwrapped._np_random = None
-        else:
-            rng = np.random.Generator(getattr(np.random, state["np_random"]["bit_generator"])())
-            rng.bit_generator.state = state["np_random"]
-            unwrapped._np_random = rng
-        unwrapped._np_random_seed = state["np_random_seed"]
+        for name, values in poses.items():
+            getattr(data, name)[:] = values
+        self.elapsed_steps = int(steps)
+        self.gym_env._np_random = rng  # the private field: the public property would create a generator if None
+        self.gym_env._np_random_seed = state.get("np_random_seed")
         self.agents = list(state["agents"])
-        self._state = None if state["state"] is None else np.array(state["state"])
-        if self._lean_step is not None:
-            self._lean_step.bind()
-        self._direct = self._can_step_directly()
+        self._state = saved_obs
 
     def render(self) -> np.ndarray | None:
         return self.gym_env.render()
 
     def close(self) -> None:
         self.gym_env.close()
-
-
-class _LeanV5Step:
-    """HalfCheetah-v5's `step`, restated with fewer Python calls: the same operations on the same values, so the
-    same bits (tests/test_mamujoco.py compares the two step by step, with default and non-default parameters).
-
-    HalfCheetah is the cheapest v5 robot to simulate (about 27 us of mj_step on a 2-core machine), so the 9 us of
-    Python that gymnasium's step adds around it (a copy of the action to check its shape, the `dt` property, two
-    `flatten` copies, three dicts) are a quarter of the step; this does the same work in about 6 us. The other
-    robots simulate for longer, so their own steps are used as they are. Only for the exact gymnasium class (a
-    subclass may change the step), not with ``render_mode="human"`` (whose step also draws a frame), and only while
-    the methods it restates are those of a verified gymnasium release (checked at every reset, so a patched reward
-    is honoured and a gymnasium that changed its step keeps that step).
-    """
-
-    # What the lean step restates. If any is replaced (reward shaping by patching the class or the instance) or its
-    # source is not one verified below (a gymnasium release that changed it), the env's own step runs instead.
-    RESTATED = ("step", "_get_rew", "_get_obs", "control_cost", "do_simulation", "_step_mujoco_simulation", "dt")
-    # sha256 of the RESTATED methods' source (`_source_fingerprint`) in the gymnasium releases checked to match.
-    VERIFIED_SOURCES = {
-        "d09e602ff01dfc8805f0bf5e710cae0fc3d6b5d6a8e4ee33a799376336a64720": "gymnasium 1.0.0 to 1.4.0 (all releases)",
-    }
-
-    def __init__(self, env: Any):
-        self.env = env
-        self.bind()
-
-    @classmethod
-    def for_env(cls, env: Any) -> _LeanV5Step | None:
-        from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
-
-        return cls(env) if type(env) is HalfCheetahEnv and env.render_mode != "human" else None
-
-    def restates_env(self) -> bool:
-        """Whether every method the lean step restates is gymnasium's own, in a verified version (not patched)."""
-        env = self.env
-        if any(name in vars(env) for name in self.RESTATED):
-            return False
-        return _source_fingerprint(type(env), self.RESTATED) in self.VERIFIED_SOURCES
-
-    def bind(self) -> None:
-        """Cache the MuJoCo arrays and constants the step reads; called again at every reset."""
-        env = self.env
-        self.active = self.restates_env()
-        self.model, self.data = env.model, env.data
-        self.qpos, self.qvel, self.ctrl = env.data.qpos, env.data.qvel, env.data.ctrl
-        self.frame_skip, self.dt = env.frame_skip, env.dt
-        self.first_observed = 1 if env._exclude_current_positions_from_observation else 0
-
-    def __call__(self, action: np.ndarray) -> tuple[np.ndarray, np.float64, bool, bool, dict[str, np.float64]]:
-        """One v5 step with a float64 action of the right shape (what `MaMuJoCoEnv.global_action` makes)."""
-        env, qpos = self.env, self.qpos
-        if not self.active:
-            return env.step(action)
-        x_position_before = qpos[0]
-        self.ctrl[:] = action
-        mujoco.mj_step(self.model, self.data, self.frame_skip)
-        mujoco.mj_rnePostConstraint(self.model, self.data)
-        x_position_after = qpos[0]
-        x_velocity = (x_position_after - x_position_before) / self.dt
-        observation = np.concatenate((qpos[self.first_observed :], self.qvel))
-        forward_reward = env._forward_reward_weight * x_velocity
-        ctrl_cost = env._ctrl_cost_weight * np.sum(np.square(action))
-        info = {
-            "x_position": x_position_after,
-            "x_velocity": x_velocity,
-            "reward_forward": forward_reward,
-            "reward_ctrl": -ctrl_cost,
-        }
-        return observation, forward_reward - ctrl_cost, False, False, info
-
-
-def _source_fingerprint(cls: type, names: Sequence[str]) -> str | None:
-    """sha256 of the source code of `cls`'s methods (or properties) `names`; None if one is missing or has no source."""
-    functions = []
-    for name in names:
-        attribute = getattr(cls, name, None)
-        if attribute is None:
-            return None
-        functions.append(attribute.fget if isinstance(attribute, property) else attribute)
-    return _fingerprint_functions(tuple(functions))
-
-
-@functools.lru_cache(maxsize=16)
-def _fingerprint_functions(functions: tuple[Any, ...]) -> str | None:
-    try:
-        source = "\n".join(inspect.getsource(function) for function in functions)
-    except (OSError, TypeError):
-        return None
-    return hashlib.sha256(source.encode()).hexdigest()
 
 
 class BatchedMaMuJoCo(BatchedEnv):
@@ -708,10 +595,6 @@ def batched_env(num_envs: int, scenario: str, agent_conf: str, agent_obsk: int =
     return BatchedMaMuJoCo(num_envs, scenario, agent_conf, agent_obsk, **kwargs)
 
 
-class _Unusual(Exception):
-    """Internal: the fast action path saw something it does not handle."""
-
-
 def parallel_env(scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any) -> MaMuJoCoEnv:
     """One copy of a multi-agent MuJoCo task (see `MaMuJoCoEnv` for the keyword arguments)."""
     return MaMuJoCoEnv(scenario=scenario, agent_conf=agent_conf, agent_obsk=agent_obsk, **kwargs)
@@ -812,41 +695,34 @@ def _get_mujoco_state(model: mujoco.MjModel, data: mujoco.MjData, bit: int) -> n
     return values
 
 
-def _wrapper_roles(env: gymnasium.Env) -> tuple[Any, list[gymnasium.Wrapper] | None]:
-    """The TimeLimit around the v5 env and the other wrappers, if all are ones `step` may pass by (else None)."""
-    time_limit, others = None, []
-    while isinstance(env, gymnasium.Wrapper):
-        if type(env) is gymnasium.wrappers.TimeLimit and time_limit is None:
-            time_limit = env
-        elif type(env) in (gymnasium.wrappers.OrderEnforcing, gymnasium.wrappers.PassiveEnvChecker):
-            others.append(env)
-        else:
-            return time_limit, None
-        env = env.env
-    return time_limit, others
+def _finite_array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """`value` as a float64 array of `shape`, or a ValueError naming `what` (wrong shape, not numbers, NaN or inf)."""
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{what} must be an array of numbers of shape {shape}, got {type(value).__name__}") from error
+    if array.shape != tuple(shape):
+        raise ValueError(f"{what} has shape {array.shape}; this model needs {tuple(shape)}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{what} contains NaN or inf")
+    return array
 
 
-def _wrapper_attribute(env: gymnasium.Env, name: str) -> Any:
-    """The attribute `name` of the first wrapper in `env`'s chain that has it (None if none has)."""
-    while env is not None:
-        if name in vars(env):
-            return vars(env)[name]
-        env = getattr(env, "env", None)
-    return None
+def _headless() -> bool:
+    """Linux without an X11 or Wayland display (where glfw cannot open a window)."""
+    return sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
 
 
-def _set_wrapper_attribute(env: gymnasium.Env, name: str, value: Any) -> None:
-    while env is not None:
-        if name in vars(env):
-            setattr(env, name, value)
-            return
-        env = getattr(env, "env", None)
+def _check_display() -> None:
+    """render_mode="human" opens a glfw window; without a display glfw aborts the process (SIGABRT), so refuse here."""
+    if _headless():
+        raise RuntimeError(
+            "render_mode='human' needs a display (DISPLAY or WAYLAND_DISPLAY is unset); use render_mode='rgb_array' "
+            "and save the frames instead"
+        )
 
 
 def _select_headless_gl() -> None:
     """Offscreen rendering on a Linux machine without a display needs EGL (or OSMesa); glfw would fail there."""
-    headless = (
-        sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
-    )
-    if headless and "MUJOCO_GL" not in os.environ:
+    if _headless() and "MUJOCO_GL" not in os.environ:
         os.environ["MUJOCO_GL"] = "egl"

@@ -333,56 +333,33 @@ def test_truncation_after_1000_steps_and_max_episode_steps():
     assert [short.step(zero)[3]["agent_2"] for _ in range(5)] == [False] * 4 + [True]
 
 
-@pytest.mark.parametrize(("scenario", "agent_conf"), [("HalfCheetah", "3x2"), ("Hopper", "3x1")])
-def test_stepping_past_gymnasiums_wrappers_changes_nothing(scenario, agent_conf, monkeypatch):
-    """After the first step, `step` calls the v5 env itself and keeps the time limit; the wrapped path must agree."""
-    fast = mamujoco.parallel_env(scenario, agent_conf, 1, max_episode_steps=7)
-    wrapped = mamujoco.parallel_env(scenario, agent_conf, 1, max_episode_steps=7)
-    monkeypatch.setattr(wrapped, "_can_step_directly", lambda: False)
-    rng = np.random.default_rng(0)
-    fast.reset(seed=1), wrapped.reset(seed=1)
-    ends = 0
-    for t in range(40):
-        actions = {a: rng.uniform(-1.2, 1.2, fast.action_space(a).shape) for a in fast.possible_agents}
-        out_fast, out_wrapped = fast.step(actions), wrapped.step(actions)
-        for got, expected in zip(out_fast, out_wrapped, strict=True):
-            assert got.keys() == expected.keys()
-            for agent in got:
-                np.testing.assert_equal(got[agent], expected[agent], err_msg=f"step {t}")
-        assert fast.gym_env._elapsed_steps == wrapped.gym_env._elapsed_steps
-        if not fast.agents:
-            ends += 1
-            fast.reset(), wrapped.reset()
-    assert fast._direct and not wrapped._direct and ends >= 5
-
-
-LEAN_PARAMETERS = [
-    {},
-    {
-        "forward_reward_weight": 2.5,
-        "ctrl_cost_weight": 0.3,
-        "exclude_current_positions_from_observation": False,
-        "frame_skip": 3,
-        "max_episode_steps": 250,
-    },
+RAW_PARAMETERS = [
+    ("HalfCheetah", "3x2", {}),
+    (
+        "HalfCheetah",
+        "3x2",
+        {
+            "forward_reward_weight": 2.5,
+            "ctrl_cost_weight": 0.3,
+            "exclude_current_positions_from_observation": False,
+            "frame_skip": 3,
+            "max_episode_steps": 250,
+        },
+    ),
+    ("Hopper", "3x1", {"max_episode_steps": 7}),
 ]
 
 
-@pytest.mark.parametrize("kwargs", LEAN_PARAMETERS)
-def test_lean_halfcheetah_step_is_gymnasiums_step_bit_for_bit(kwargs):
-    """HalfCheetah steps through `_LeanV5Step` instead of gymnasium's own step: every output must be the same bits.
+@pytest.mark.parametrize(("scenario", "agent_conf", "kwargs"), RAW_PARAMETERS)
+def test_steps_are_gymnasiums_steps_bit_for_bit(scenario, agent_conf, kwargs):
+    """Ours steps the bare v5 env and keeps the time limit itself: every output must be the wrapped gymnasium env's.
 
-    Compared with a plain gymnasium env over 1200 clipped random actions and the resets between episodes, with the
-    default and with non-default parameters; then once more after the model's timestep changes between episodes
-    (the lean step rereads it at reset).
+    Compared with a plain ``gymnasium.make`` env (TimeLimit and all) over 1200 clipped random actions and the resets
+    between episodes (time limits, and Hopper's falls), with default and non-default parameters; then once more
+    after the model's timestep changes between episodes.
     """
-    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 2, **kwargs)
-    assert ours._lean_step is not None
-    # Releases up to 1.4.0 were checked to have the restated source; a later one may step aside (then this test
-    # checks the fallback, and `_LeanV5Step.VERIFIED_SOURCES` is where its fingerprint goes once compared).
-    released = tuple(int(part) for part in gymnasium.__version__.split(".")[:3] if part.isdigit())
-    assert ours._lean_step.active or released > (1, 4, 0), f"gymnasium {gymnasium.__version__} should be verified"
-    single = gymnasium.make("HalfCheetah-v5", **kwargs)
+    ours = mamujoco.parallel_env(scenario, agent_conf, 2, **kwargs)
+    single = gymnasium.make(f"{scenario}-v5", **kwargs)
     rng = np.random.default_rng(4)
     ours.reset(seed=2), single.reset(seed=2)
     episodes = 0
@@ -391,76 +368,28 @@ def test_lean_halfcheetah_step_is_gymnasiums_step_bit_for_bit(kwargs):
             for env in (ours.gym_env, single):
                 env.unwrapped.model.opt.timestep = 0.02
             ours.reset(), single.reset()
-        actions = {a: rng.uniform(-1.5, 1.5, 2).astype(np.float32) for a in ours.possible_agents}
+        actions = {a: rng.uniform(-1.5, 1.5, ours.action_space(a).shape).astype(np.float32) for a in ours.agents}
         _, rewards, terms, truncs, infos = ours.step(actions)
         state, reward, term, trunc, info = single.step(ours.global_action(actions))
         np.testing.assert_array_equal(ours.state(), state, err_msg=f"step {t}")
         assert (rewards["agent_0"], terms["agent_0"], truncs["agent_0"]) == (reward, term, trunc), t
+        assert ours.elapsed_steps == single._elapsed_steps
         assert infos["agent_0"].keys() == info.keys()
         for key, value in info.items():
             assert type(infos["agent_0"][key]) is type(value) and infos["agent_0"][key] == value, (t, key)
-        if trunc:
+        if term or trunc:
             episodes += 1
             ours.reset(), single.reset()
-    assert ours._direct and episodes >= (1 if not kwargs else 3)
-    assert ours.gym_env.unwrapped.dt == single.unwrapped.dt == 0.02 * ours.gym_env.unwrapped.frame_skip
+    assert episodes >= (1 if not kwargs else 3)
+    assert ours.gym_env.dt == single.unwrapped.dt == 0.02 * ours.gym_env.frame_skip
 
 
-def test_lean_step_only_where_it_restates_gymnasiums_step():
-    """Other robots, subclasses of HalfCheetahEnv and human rendering keep gymnasium's own step."""
-    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
-
-    class Faster(HalfCheetahEnv):
-        pass
-
-    assert mamujoco._LeanV5Step.for_env(gymnasium.make("HalfCheetah-v5").unwrapped) is not None
-    assert mamujoco._LeanV5Step.for_env(Faster()) is None
-    assert mamujoco._LeanV5Step.for_env(gymnasium.make("Hopper-v5").unwrapped) is None
-    assert mamujoco._LeanV5Step.for_env(HalfCheetahEnv(render_mode="human")) is None
-    assert mamujoco.parallel_env("Walker2d", "3x2", 1)._lean_step is None
-
-
-def test_lean_step_steps_aside_for_unverified_gymnasium_sources(monkeypatch):
-    """An unknown source (a future gymnasium that changed the step) runs gymnasium's own step, with its results."""
-    monkeypatch.setattr(mamujoco._LeanV5Step, "VERIFIED_SOURCES", {})
-    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 1)
-    assert ours._lean_step is not None and not ours._lean_step.active
-    single = gymnasium.make("HalfCheetah-v5")
-    ours.reset(seed=0), single.reset(seed=0)
-    calls = []
-    original = type(ours.gym_env.unwrapped).step
-    monkeypatch.setattr(type(ours.gym_env.unwrapped), "step", lambda self, a: calls.append(1) or original(self, a))
-    for _ in range(3):
-        actions = {a: np.full(2, 0.3, np.float32) for a in ours.possible_agents}
-        _, rewards, *_ = ours.step(actions)
-        _, reward, *_ = single.step(ours.global_action(actions))
-        assert rewards["agent_0"] == reward
-    assert len(calls) == 6  # gymnasium's step ran for ours as well as for the plain env
-    assert mamujoco._source_fingerprint(type(single.unwrapped), ["step"]) is not None
-    assert mamujoco._source_fingerprint(type(single.unwrapped), ["step", "a_method_gymnasium_removed"]) is None
-
-
-def test_lean_step_honours_a_patched_reward(monkeypatch):
-    """Reward shaping by patching gymnasium's class or one env instance must reach our rewards (checked at reset)."""
-    from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
-
-    ours = mamujoco.parallel_env("HalfCheetah", "3x2", 1)
-    zero = {a: np.zeros(2, np.float32) for a in ours.possible_agents}
-    ours.reset(seed=0)
-    ours.step(zero)
-    assert ours.step(zero)[1]["agent_0"] != 7.0
-
-    monkeypatch.setattr(HalfCheetahEnv, "_get_rew", lambda self, x_velocity, action: (7.0, {}))
-    ours.reset(seed=0)
-    assert [ours.step(zero)[1]["agent_0"] for _ in range(3)] == [7.0] * 3
-    monkeypatch.undo()
-
-    ours.reset(seed=0)
-    assert ours.step(zero)[1]["agent_0"] != 7.0
-    ours.gym_env.unwrapped.control_cost = lambda action: 100.0
-    ours.reset(seed=0)
-    rewards = [ours.step(zero)[1]["agent_0"] for _ in range(3)]
-    assert all(reward < -99 for reward in rewards)
+def test_max_episode_steps_minus_one_means_no_time_limit_as_in_gymnasium():
+    env = mamujoco.parallel_env("HalfCheetah", "3x2", 0, max_episode_steps=-1)
+    env.reset(seed=0)
+    zero = {a: np.zeros(2, np.float32) for a in env.possible_agents}
+    assert env.max_episode_steps is None
+    assert not any(env.step(zero)[3]["agent_0"] for _ in range(1001))
 
 
 def test_observation_dimensions_published_at_obsk_2():
