@@ -28,6 +28,13 @@ AgentArrays = dict[str, np.ndarray]
 StepResult = tuple[AgentArrays, AgentArrays, AgentArrays, AgentArrays, dict[str, Any]]
 
 
+def check_seed(seed: Any) -> int | None:
+    """`seed` if it is None or an integer >= 0 (what numpy's generators accept), else a ValueError naming it."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+    return None if seed is None else int(seed)
+
+
 def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], num_envs: int) -> AgentArrays:
     """Validate a batch of actions against each agent's single-copy action space and return them as arrays.
 
@@ -84,6 +91,7 @@ class BatchedEnv(abc.ABC):
     num_envs: int
     metadata: dict[str, Any] = {}
     render_mode: str | None = None
+    _ever_reset: np.ndarray | None = None  # per copy; `reset` sets it, and `set_state` implementations set it all
 
     @abc.abstractmethod
     def observation_space(self, agent: str) -> gymnasium.Space:
@@ -102,13 +110,30 @@ class BatchedEnv(abc.ABC):
         """Advance every copy by one joint step with validated actions."""
 
     def reset(self, seed: int | None = None, env_mask: np.ndarray | None = None) -> tuple[AgentArrays, dict[str, Any]]:
-        """Reset the copies in `env_mask` (all when None); `seed` reseeds the whole batch."""
+        """Reset the copies in `env_mask` (all when None; a bool array of shape (num_envs,)); `seed` reseeds the batch.
+
+        Stepping raises until every copy has been reset once (or restored by `set_state`).
+        """
+        seed = check_seed(seed)
         if env_mask is None:
             env_mask = np.ones(self.num_envs, dtype=bool)
-        return self._reset(np.asarray(env_mask, dtype=bool), seed)
+        mask = np.asarray(env_mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != bool:
+            raise ValueError(
+                f"env_mask must be a bool array of shape ({self.num_envs},) (one entry per copy), got "
+                f"{mask.dtype} of shape {mask.shape}"
+            )
+        out = self._reset(mask, seed)
+        self._ever_reset = mask if self._ever_reset is None else self._ever_reset | mask
+        return out
 
     def step(self, actions: dict[str, Any]) -> StepResult:
         """Step all copies: (obs, rewards, terminations, truncations, infos), each per agent of shape (E, ...)."""
+        if self._ever_reset is None or not self._ever_reset.all():
+            never = np.flatnonzero(~self._ever_reset).tolist() if self._ever_reset is not None else "all"
+            raise RuntimeError(
+                f"{type(self).__name__}.step() called before reset() (copies never reset: {never}); call reset() first"
+            )
         spaces = {agent: self.action_space(agent) for agent in self.possible_agents}
         return self._step(check_actions(actions, spaces, self.num_envs))
 
@@ -245,6 +270,8 @@ class LoopedParallelEnv(BatchedEnv):
     def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]]):
         if len(env_fns) < 1:
             raise ValueError(f"num_envs must be >= 1, got {len(env_fns)}")
+        if not all(callable(fn) for fn in env_fns):
+            raise TypeError(f"env_fns must be factories (callables returning a ParallelEnv), got {list(env_fns)!r}")
         self.envs = [fn() for fn in env_fns]
         self.num_envs = len(self.envs)
         first = self.envs[0]
@@ -316,6 +343,7 @@ class LoopedParallelEnv(BatchedEnv):
         self._last_obs = [{a: np.array(o) for a, o in obs.items()} for obs in state["last_obs"]]
         self._seed_rng = np.random.default_rng()
         self._seed_rng.bit_generator.state = state["seed_rng"]
+        self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def render(self):
         return self.envs[0].render()
@@ -339,6 +367,12 @@ class VectorEnv:
       per-agent rewards, their mean over agents) and length, valid where ``done``,
     - the env's own per-env infos of the step (e.g. ``"success"``), describing the final step where ``done``,
     - per-agent infos (e.g. ``"action_mask"``) describing the returned `obs`.
+
+    These are the semantics of Gymnasium's ``AutoresetMode.SAME_STEP``, but not its code: that autoreset lives inside
+    ``SyncVectorEnv``/``AsyncVectorEnv``, which step a list of single-agent ``gymnasium.Env``s one by one, while the
+    natively batched ports here reset a subset of their copies in one array operation and key everything by agent.
+    ``final_obs`` is also dense (every copy; `obs` where not done) rather than Gymnasium's object array with None,
+    so that bootstrapping at truncation is one ``np.where``.
     """
 
     def __init__(self, batched: BatchedEnv):
@@ -352,18 +386,11 @@ class VectorEnv:
         self._episode_length = np.zeros(self.num_envs, dtype=np.int64)
 
     @classmethod
-    def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int, num_workers: int = 0) -> VectorEnv:
-        """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory), stepped in this process or,
-        with `num_workers` >= 1, in that many subprocesses (`cleandpo.workers.SubprocessBatchedEnv`)."""
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0 (0: step in this process), got {num_workers}")
-        if num_workers:
-            from cleandpo.workers import SubprocessBatchedEnv
-
-            return cls(SubprocessBatchedEnv([env_fn] * num_envs, num_workers=num_workers))
-        return cls(LoopedParallelEnv([env_fn] * num_envs))
+    def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int) -> VectorEnv:
+        """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory), stepped in this process."""
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        return cls(LoopedParallelEnv([env_fn] * int(num_envs)))
 
     def reset(self, seed: int | None = None) -> tuple[AgentArrays, dict[str, Any]]:
         """Reset every copy; `seed` makes the whole batch reproducible."""

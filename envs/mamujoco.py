@@ -400,7 +400,8 @@ class MaMuJoCoEnv(ParallelEnv):
                 f"the state is of {state['scenario']} {state['agent_conf']}; "
                 f"this env is {self.scenario} {self.agent_conf}"
             )
-        if not isinstance(state["agents"], list | tuple) or not all(agent in self.possible_agents for agent in state["agents"]):
+        agents = state["agents"]
+        if not isinstance(agents, list | tuple) or not all(agent in self.possible_agents for agent in agents):
             raise ValueError(
                 f"the state's agents {state['agents']!r} are not agents of this env: {self.possible_agents}"
             )

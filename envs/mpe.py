@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import os
 from typing import Any
 
 import gymnasium
@@ -142,6 +143,23 @@ def _check_float(name: str, value: Any, positive: bool, allow_inf: bool = False)
     return value
 
 
+def _check_memory(num_envs: int, num_agents: int, obs_dim: int) -> None:
+    """Refuse, before allocating, a batch whose step would not fit in this machine's memory.
+
+    The contact forces use a (num_agents, pairs) incidence table and a (num_envs, num_agents, pairs) float64
+    temporary per step, pairs = num_agents * (num_agents - 1) / 2, so memory grows with the cube of the agent count.
+    """
+    pairs = num_agents * (num_agents - 1) // 2
+    needed = 8 * num_agents * pairs * (1 + num_envs) + 4 * num_envs * num_agents * obs_dim + 64 * num_envs * pairs
+    available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed > available:
+        raise ValueError(
+            f"num_agents={num_agents} with num_envs={num_envs} needs about {needed / 2**30:.3g} GiB to step (the "
+            f"contact forces grow with num_envs * num_agents^3), more than this machine's {available / 2**30:.0f} "
+            "GiB; use fewer agents or copies"
+        )
+
+
 class MPEEnv(BatchedEnv):
     """`num_envs` copies of one MPE task, stepped as arrays; see the module docstring and docs/envs/mpe.md.
 
@@ -179,8 +197,9 @@ class MPEEnv(BatchedEnv):
         self.num_landmarks = {"simple_spread": self.num_agents, "line_control": 2, "circle_control": 1}[task]
 
         n, num_landmarks = self.num_agents, self.num_landmarks
-        self.possible_agents = [f"agent_{i}" for i in range(n)]
         obs_dim = 4 + 2 * num_landmarks + 2 * (n - 1)
+        _check_memory(self.num_envs, n, obs_dim)
+        self.possible_agents = [f"agent_{i}" for i in range(n)]
         self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
         self._action_space = gymnasium.spaces.Discrete(len(ACTION_MEANINGS))
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (4 * n + 2 * num_landmarks,), dtype=np.float32)
@@ -346,17 +365,37 @@ class MPEEnv(BatchedEnv):
         }
 
     def set_state(self, state: dict) -> None:
-        if state["positions"].shape != self.positions.shape:
-            raise ValueError(f"saved state has positions {state['positions'].shape}, this env {self.positions.shape}")
-        self.positions, self.velocities = state["positions"].copy(), state["velocities"].copy()
-        self.landmarks, self.t = state["landmarks"].copy(), state["t"].copy()
-        self._rngs = None
+        """Restore what `get_state` returned; checked whole before anything changes."""
+        required = ("positions", "velocities", "landmarks", "t", "rngs")
+        if not isinstance(state, dict) or not set(required) <= state.keys():
+            raise ValueError(f"not an MPE state (a dict with {list(required)}): {type(state).__name__}")
+        arrays = {}
+        for name in required[:3]:
+            value = np.asarray(state[name])
+            expected = getattr(self, name).shape
+            if value.shape != expected or value.dtype.kind != "f" or not np.isfinite(value).all():
+                raise ValueError(
+                    f"saved {name!r} must be finite floats of shape {expected}, got {value.dtype} {value.shape}"
+                )
+            arrays[name] = value.astype(np.float64, copy=True)
+        t = np.asarray(state["t"])
+        if t.shape != (self.num_envs,) or t.dtype.kind not in "iu" or (t < 0).any() or (t > self.episode_length).any():
+            raise ValueError(f"saved 't' must be {self.num_envs} integers in [0, {self.episode_length}], got {t!r}")
+        rngs = None
         if state["rngs"] is not None:
-            self._rngs = []
+            if not isinstance(state["rngs"], list | tuple) or len(state["rngs"]) != self.num_envs:
+                raise ValueError(f"saved 'rngs' must be a list of {self.num_envs} generator states (one per copy)")
+            rngs = []
             for saved in state["rngs"]:
                 rng = np.random.default_rng()
-                rng.bit_generator.state = saved
-                self._rngs.append(rng)
+                try:
+                    rng.bit_generator.state = saved
+                except (TypeError, ValueError, KeyError) as error:
+                    raise ValueError(f"saved 'rngs' holds a value that is not a generator state: {error}") from error
+                rngs.append(rng)
+        self.positions, self.velocities, self.landmarks = arrays["positions"], arrays["velocities"], arrays["landmarks"]
+        self.t, self._rngs = t.astype(np.int64), rngs
+        self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def state(self) -> np.ndarray:
         """Global state of every copy, (E, 4N + 2L) float32: all positions, all velocities, all landmarks."""

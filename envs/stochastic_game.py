@@ -13,13 +13,29 @@ caches it, and every copy of the environment refers to the same `StochasticGame`
 from __future__ import annotations
 
 import functools
+import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView
+from cleandpo.vector import BatchedEnv, ParallelView, check_seed
+
+
+def _check_int(name: str, value: object, minimum: int) -> int:
+    """`value` if it is an integer >= `minimum` (not a bool or a float), else a ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _memory_bytes() -> int:
+    """This machine's physical memory (what a table must fit in)."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,9 +48,14 @@ class StochasticGame:
 
     def __post_init__(self):
         reward, transition = self.reward, self.transition
+        if not isinstance(reward, np.ndarray) or not isinstance(transition, np.ndarray):
+            kinds = f"{type(reward).__name__} and {type(transition).__name__}"
+            raise TypeError(f"reward and transition must be numpy arrays, got {kinds}")
         if reward.ndim < 2:
             raise ValueError(f"reward must have shape (S, A, ..., A) with at least one agent axis, got {reward.shape}")
         num_states, num_actions = reward.shape[0], reward.shape[1]
+        if num_states < 1 or num_actions < 1:
+            raise ValueError(f"the game needs at least one state and one action; reward has shape {reward.shape}")
         if any(n != num_actions for n in reward.shape[1:]):
             raise ValueError(f"every agent must have the same number of actions; reward has shape {reward.shape}")
         if transition.shape != reward.shape + (num_states,):
@@ -53,8 +74,8 @@ class StochasticGame:
         worst = np.abs(row_sums - 1.0).max()
         if worst > 1e-4:
             raise ValueError(f"every transition row P(.|s, a) must sum to 1; the worst row sums to 1 {worst:+.2e}")
-        if self.horizon < 1:
-            raise ValueError(f"horizon (episode length) must be >= 1, got {self.horizon}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer) or self.horizon < 1:
+            raise ValueError(f"horizon (episode length) must be >= 1, got {self.horizon!r}")
 
     @property
     def num_states(self) -> int:
@@ -88,16 +109,39 @@ class StochasticGame:
     def from_arrays(cls, reward: np.ndarray, transition: np.ndarray, horizon: int | None = None) -> StochasticGame:
         """A game from given tables (validated); `horizon` defaults to the number of states."""
         reward, transition = np.asarray(reward), np.asarray(transition)
-        return cls(reward, transition, int(reward.shape[0] if horizon is None else horizon))
+        return cls(reward, transition, (reward.shape[0] if reward.ndim else 0) if horizon is None else horizon)
 
     @classmethod
     def from_npz(cls, path: str | Path, horizon: int | None = None) -> StochasticGame:
-        """Load a game saved with arrays ``reward`` and ``transition`` (e.g. the DPO authors' 30-state game)."""
-        with np.load(path) as data:
+        """Load a game saved with arrays ``reward`` and ``transition`` (e.g. the DPO authors' 30-state game).
+
+        Anything wrong with the file (not there, not an .npz archive, truncated, arrays missing or of the wrong
+        shape, type or values) raises a ValueError naming the file and the problem.
+        """
+        name = repr(str(path))
+        if not Path(path).is_file():
+            raise ValueError(f"game file {name} does not exist (or is not a file)")
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
+            raise ValueError(f"game file {name} is not a readable .npz archive (truncated?): {error}") from error
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(
+                f"game file {name} holds a single array (an .npy file); save a game with "
+                "np.savez(path, reward=reward, transition=transition)"
+            )
+        with data:
             missing = {"reward", "transition"} - set(data.files)
             if missing:
-                raise ValueError(f"{path} lacks arrays {sorted(missing)}; it has {data.files}")
-            return cls.from_arrays(data["reward"], data["transition"], horizon)
+                raise ValueError(f"game file {name} lacks the arrays {sorted(missing)}; it has {data.files}")
+            try:
+                reward, transition = data["reward"], data["transition"]
+            except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
+                raise ValueError(f"game file {name} has an unreadable array (truncated?): {error}") from error
+        try:
+            return cls.from_arrays(reward, transition, horizon)
+        except (ValueError, TypeError) as error:
+            raise ValueError(f"game file {name}: {error}") from error
 
     @classmethod
     def generate(
@@ -107,14 +151,19 @@ class StochasticGame:
 
         Cached per process, so asking twice for the same game returns the same tables.
         """
-        for name, value, minimum in (
-            ("num_states", num_states, 1),
-            ("num_agents", num_agents, 1),
-            ("num_actions", num_actions, 2),
-        ):
-            if value < minimum:
-                raise ValueError(f"{name} must be >= {minimum}, got {value}")
-        return _generate_cached(seed, num_states, num_agents, num_actions, num_states if horizon is None else horizon)
+        seed = _check_int("seed", seed, 0)
+        num_states = _check_int("num_states", num_states, 1)
+        num_agents = _check_int("num_agents", num_agents, 1)
+        num_actions = _check_int("num_actions", num_actions, 2)
+        horizon = num_states if horizon is None else _check_int("horizon (episode length)", horizon, 1)
+        table_bytes = 4 * num_states**2 * num_actions**num_agents  # the float32 transition table, (S, A^N, S)
+        if table_bytes > _memory_bytes():
+            raise ValueError(
+                f"num_states={num_states}, num_agents={num_agents}, num_actions={num_actions} need a transition table "
+                f"of S^2 * A^N float32 = {table_bytes / 2**30:.3g} GiB, more than this machine's "
+                f"{_memory_bytes() / 2**30:.0f} GiB; use fewer agents, actions or states"
+            )
+        return _generate_cached(seed, num_states, num_agents, num_actions, horizon)
 
     # --- exact analysis -----------------------------------------------------------------------------------------
 
@@ -194,10 +243,10 @@ class StochasticGameEnv(BatchedEnv):
     metadata = {"name": "stochastic_game_v0", "render_modes": []}
 
     def __init__(self, game: StochasticGame, num_envs: int = 1):
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if not isinstance(game, StochasticGame):
+            raise TypeError(f"game must be a StochasticGame, got {type(game).__name__}")
         self.game = game
-        self.num_envs = num_envs
+        self.num_envs = _check_int("num_envs", num_envs, 1)
         self.possible_agents = [f"agent_{i}" for i in range(game.num_agents)]
         self._observation_space = gymnasium.spaces.Box(0.0, 1.0, (game.num_states,), dtype=np.float32)
         self._action_space = gymnasium.spaces.Discrete(game.num_actions)
@@ -219,7 +268,7 @@ class StochasticGameEnv(BatchedEnv):
 
     def _reset(self, env_mask, seed):
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            self.rng = np.random.default_rng(check_seed(seed))
         self.states[env_mask] = 0
         self.t[env_mask] = 0
         return self._observe(), {}
@@ -247,11 +296,27 @@ class StochasticGameEnv(BatchedEnv):
         return {"states": self.states.copy(), "t": self.t.copy(), "rng": self.rng.bit_generator.state}
 
     def set_state(self, state: dict) -> None:
-        if state["states"].shape != (self.num_envs,):
-            raise ValueError(f"saved state holds {state['states'].shape[0]} copies, this env has {self.num_envs}")
-        self.states, self.t = state["states"].copy(), state["t"].copy()
-        self.rng = np.random.default_rng()
-        self.rng.bit_generator.state = state["rng"]
+        """Restore what `get_state` returned; checked whole before anything changes."""
+        if not isinstance(state, dict) or not {"states", "t", "rng"} <= state.keys():
+            raise ValueError(f"not a stochastic-game state (a dict with 'states', 't', 'rng'): {type(state).__name__}")
+        checked = {}
+        for name, high in (("states", self.game.num_states - 1), ("t", self.game.horizon)):
+            value = np.asarray(state[name])
+            if value.shape != (self.num_envs,) or value.dtype.kind not in "iu":
+                raise ValueError(
+                    f"saved {name!r} must be integers of shape ({self.num_envs},) (one per copy), "
+                    f"got {value.dtype} of shape {value.shape}"
+                )
+            if value.size and (value.min() < 0 or value.max() > high):
+                raise ValueError(f"saved {name!r} must lie in [0, {high}], got {value.tolist()}")
+            checked[name] = value.astype(np.int64)
+        rng = np.random.default_rng()
+        try:
+            rng.bit_generator.state = state["rng"]
+        except (TypeError, ValueError, KeyError) as error:
+            raise ValueError(f"saved 'rng' is not a {type(rng.bit_generator).__name__} state: {error}") from error
+        self.states, self.t, self.rng = checked["states"], checked["t"], rng
+        self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def state(self) -> np.ndarray:
         """Global state of every copy: the one-hot state, which every agent already observes."""
@@ -264,7 +329,8 @@ def _make_game(game: StochasticGame | None, game_path: str | None, **generate_kw
     if game is not None:
         return game
     if game_path is not None:
-        return StochasticGame.from_npz(game_path, generate_kwargs.get("horizon"))
+        horizon = generate_kwargs.get("horizon")
+        return StochasticGame.from_npz(game_path, None if horizon is None else _check_int("horizon", horizon, 1))
     return StochasticGame.generate(**generate_kwargs)
 
 

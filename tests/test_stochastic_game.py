@@ -133,7 +133,7 @@ def test_loader_rejects_bad_horizon_and_incomplete_npz(tmp_path):
         StochasticGame.from_arrays(game.reward, game.transition, horizon=0)
     path = tmp_path / "incomplete.npz"
     np.savez(path, reward=game.reward)
-    with pytest.raises(ValueError, match="lacks arrays \\['transition'\\]"):
+    with pytest.raises(ValueError, match="lacks the arrays \\['transition'\\]"):
         StochasticGame.from_npz(path)
     with pytest.raises(ValueError, match="num_actions must be >= 2"):
         StochasticGame.generate(num_actions=1)

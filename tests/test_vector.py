@@ -128,8 +128,9 @@ def test_from_parallel_env_matches_the_factory_and_validates_num_envs():
     envs = VectorEnv.from_parallel_env(lambda: CountdownEnv(), num_envs=3)
     obs, _ = envs.reset(seed=1)
     assert obs["pointer"].shape == (3, 3)
-    with pytest.raises(ValueError, match="num_envs must be >= 1, got 0"):
-        VectorEnv.from_parallel_env(lambda: CountdownEnv(), num_envs=0)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match=f"num_envs must be an integer >= 1, got {bad!r}"):
+            VectorEnv.from_parallel_env(lambda: CountdownEnv(), num_envs=bad)
 
 
 @pytest.mark.parametrize(
