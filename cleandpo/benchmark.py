@@ -209,17 +209,22 @@ def mismatched_results(runs: list[Run]) -> list[str]:
 # --- claims: which process works on a run ---------------------------------------------------------------------------
 
 
-def process_start(pid: int) -> str | None:
-    """The kernel's start time of `pid` (/proc/PID/stat field 22), which tells a pid apart from a reused one."""
+def process_stat(pid: int) -> list[str] | None:
+    """The fields of /proc/PID/stat after the command name (state first), or None when there is no such process."""
     try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return stat.rsplit(")", 1)[1].split()[19]
+
+
+def process_start(pid: int) -> str | None:
+    """The kernel's start time of `pid` (field 22 of /proc/PID/stat), which tells a pid apart from a reused one."""
+    stat = process_stat(pid)
+    return stat[19] if stat else None
 
 
 def alive(pid: int | None, start: str | None) -> bool:
-    """Whether process `pid` (started at `start`, when known) still runs on this host."""
+    """Whether process `pid` (started at `start`, when known) still runs on this host; a zombie does not."""
     if not pid:
         return False
     try:
@@ -228,7 +233,10 @@ def alive(pid: int | None, start: str | None) -> bool:
         return False
     except PermissionError:
         pass
-    return start is None or process_start(pid) in (None, start)
+    stat = process_stat(pid)
+    if stat is None:  # no /proc (not Linux): the signal check is all there is
+        return True
+    return stat[0] != "Z" and (start is None or stat[19] == start)
 
 
 def works_in(folder: Path) -> bool:

@@ -1,22 +1,25 @@
-"""Learning curves and aggregate scores from `cleandpo.benchmark` folders (``OUT/<task>/<algo>/seed_<n>/scalars.csv``).
+"""Learning curves and aggregate scores from benchmark folders or the committed results/ CSVs, with rliable.
 
-The figure follows the paper's layout: one panel per task, algorithms as colours, the mean over seeds with a 95%
-bootstrap confidence band. The table gives, per task and algorithm, the final score (mean of each run's last
-`--final-fraction` of logged points) as mean and IQM with 95% bootstrap intervals, normalised per task when reference
-scores are given; it is printed and written to ``<out>_table.md``. ``--marl-eval`` also writes the runs in
-marl-eval's JSON layout.
+Reads either layout of `cleandpo.benchmark`: run folders ``ROOT/<task>/<algo>/seed_<n>/scalars.csv`` or the compact
+``ROOT/<task>/<algo>/seed_<n>.csv.gz`` of `cleandpo.results` (e.g. ``results/mpe``). The figure follows the paper's
+layout: one panel per task, algorithms as colours, the mean over seeds with a 95% stratified-bootstrap confidence
+band. The table gives, per task and algorithm, the final score (mean of each run's last `--final-fraction` of logged
+points) as mean and IQM (interquartile mean) with 95% stratified-bootstrap intervals, computed by `rliable`
+(Agarwal et al., 2021: the field's standard), normalised per task when reference scores are given. ``--aggregate``
+adds each algorithm's IQM over every task and seed (normalise first, with ``--reference``); ``--compare X Y`` adds
+the probability that X's final score beats Y's, per task and overall, with its interval. The table is printed and
+written to ``<out>_table.md``; ``--marl-eval`` also writes the runs in marl-eval's JSON layout.
 
 Example::
 
     python -m cleandpo.plot results/stochastic_game --metric charts/normalized_score \\
-        --hline 1.0 --hline-label "global optimum" --out docs/results/stochastic_game
+        --hline 1.0 --hline-label "global optimum" --out docs/results/stochastic_game --compare DPO IPPO
     python -m cleandpo.plot results/mpe --hline simple_spread=-18.7 line_control=-22.4 circle_control=-16.4
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from collections import defaultdict
@@ -24,46 +27,95 @@ from pathlib import Path
 
 import numpy as np
 
+from cleandpo import results
+
 Curves = dict[str, dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]]  # task -> algo -> seed -> (steps, values)
 
 
-def load_curves(root: Path, metric: str) -> Curves:
-    """Every run's (steps, values) of `metric` under `root`."""
-    curves: Curves = defaultdict(lambda: defaultdict(dict))
-    files = sorted(Path(root).glob("*/*/seed_*/scalars.csv"))
+def run_files(root: Path) -> dict[tuple[str, str, int], Path]:
+    """(task, algo, seed) -> the run's file under `root`; a run folder's full scalars.csv wins over its CSV export."""
+    files: dict[tuple[str, str, int], Path] = {}
+    for path in sorted(Path(root).glob("*/*/seed_*.csv.gz")):
+        seed = path.name.removeprefix("seed_").removesuffix(".csv.gz")
+        if seed.isdigit():
+            files[(path.parent.parent.name, path.parent.name, int(seed))] = path
+    for path in sorted(Path(root).glob("*/*/seed_*/scalars.csv")):
+        seed = path.parent.name.removeprefix("seed_")
+        if seed.isdigit():
+            files[(path.parent.parent.parent.name, path.parent.parent.name, int(seed))] = path
+    return files
+
+
+def load_curves(
+    root: Path,
+    metric: str,
+    tasks: list[str] | None = None,
+    algos: list[str] | None = None,
+    rename: dict[str, str] | None = None,
+) -> Curves:
+    """Every run's (steps, values) of `metric` under `root`, optionally only some tasks and algorithms, relabelled."""
+    files = run_files(root)
     if not files:
-        raise FileNotFoundError(f"no <task>/<algo>/seed_<n>/scalars.csv under {root}")
-    for path in files:
-        seed = int(path.parent.name.removeprefix("seed_"))
-        with open(path) as f:
-            rows = [(int(row["step"]), float(row["value"])) for row in csv.DictReader(f) if row["tag"] == metric]
-        if not rows:
+        raise FileNotFoundError(f"no <task>/<algo>/seed_<n>/scalars.csv or <task>/<algo>/seed_<n>.csv.gz under {root}")
+    for what, wanted, found in (("task", tasks, {k[0] for k in files}), ("algo", algos, {k[1] for k in files})):
+        unknown = sorted(set(wanted or []) - found)
+        if unknown:
+            raise ValueError(f"--{what}s {', '.join(unknown)}: not under {root}; there: {', '.join(sorted(found))}")
+    unknown = sorted(set(rename or {}) - {k[1] for k in files})
+    if unknown:
+        raise ValueError(f"--rename {', '.join(unknown)}: no such algorithm under {root}")
+    curves: Curves = defaultdict(lambda: defaultdict(dict))
+    for (task, algo, seed), path in files.items():
+        if (tasks and task not in tasks) or (algos and algo not in algos):
+            continue
+        run = results.read_run(path)
+        if metric not in run:
             raise ValueError(f"{path} has no scalar {metric!r}")
-        rows.sort()
-        steps, values = (np.array(column) for column in zip(*rows, strict=True))
-        curves[path.parent.parent.parent.name][path.parent.parent.name][seed] = (steps, values)
+        steps, values = run[metric]
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{path}: {metric!r} holds non-finite values at steps {steps[~np.isfinite(values)][:5]}")
+        curves[task][(rename or {}).get(algo, algo)][seed] = (steps, values)
     return curves
 
 
-def bootstrap_ci(
-    values: np.ndarray, statistic=np.mean, confidence: float = 0.95, resamples: int = 2000, seed: int = 0
-) -> tuple[float, float]:
-    """Percentile bootstrap interval of `statistic` over the first axis of `values` (seeds)."""
-    values = np.asarray(values, dtype=float)
-    rng = np.random.default_rng(seed)
-    indices = rng.integers(len(values), size=(resamples, len(values)))
-    stats = np.array([statistic(values[i], axis=0) for i in indices])
-    alpha = (1 - confidence) / 2
-    low, high = np.quantile(stats, [alpha, 1 - alpha], axis=0)
-    return low, high
+def interval_estimates(scores: dict, statistic, reps: int, seed: int = 0) -> tuple[dict, dict]:
+    """rliable's stratified-bootstrap point estimates and 95% percentile intervals, reproducible for a given seed.
+
+    `scores` maps a name to a (runs, tasks, ...) array, or to a pair of them for a statistic of two algorithms.
+    rliable draws its resamples from numpy's global generator; it is seeded here and restored afterwards.
+    """
+    try:
+        from rliable import library
+    except ImportError:
+        raise ImportError("cleandpo.plot computes its intervals with rliable: pip install 'cleandpo[plot]'") from None
+
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return library.get_interval_estimates(scores, statistic, reps=reps, confidence_interval_size=0.95)
+    finally:
+        np.random.set_state(state)
 
 
-def iqm(values: np.ndarray, axis: int = 0) -> np.ndarray:
-    """Interquartile mean: the mean of the middle 50% of values (rliable's robust aggregate)."""
-    values = np.sort(np.asarray(values, dtype=float), axis=axis)
-    n = values.shape[axis]
-    low, high = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
-    return np.take(values, range(low, max(high, low + 1)), axis=axis).mean(axis=axis)
+def iqm_statistic(scores: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(scores)])
+
+
+def mean_statistic(scores: np.ndarray) -> np.ndarray:
+    return np.array([np.mean(scores)])
+
+
+def improvement_statistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.probability_of_improvement(x, y)])
+
+
+def curve_statistic(scores: np.ndarray) -> np.ndarray:
+    """The mean over seeds at each point of a (seeds, 1, points) array of curves."""
+    return scores.mean(axis=(0, 1))
 
 
 def on_grid(runs: dict[int, tuple[np.ndarray, np.ndarray]], points: int = 100) -> tuple[np.ndarray, np.ndarray]:
@@ -87,31 +139,88 @@ def final_scores(curves: Curves, final_fraction: float = 0.1) -> dict[str, dict[
     return scores
 
 
+def normalised(scores: dict[str, dict[str, np.ndarray]], references: dict[str, tuple[float, float]] | None) -> dict:
+    """Scores mapped to (score - low) / (high - low) per task where a reference is given."""
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for task, algos in scores.items():
+        low, high = (references or {}).get(task, (0.0, 1.0))
+        out[task] = {algo: (values - low) / (high - low) for algo, values in algos.items()}
+    return out
+
+
 def aggregate_table(
-    scores: dict[str, dict[str, np.ndarray]], references: dict[str, tuple[float, float]] | None = None
+    scores: dict[str, dict[str, np.ndarray]],
+    references: dict[str, tuple[float, float]] | None = None,
+    reps: int = 10_000,
+    overall: bool = False,
 ) -> list[dict]:
-    """Rows of task, algo, seeds, mean and IQM with 95% bootstrap intervals; normalised where a reference is given."""
+    """Rows of task, algo, seeds, mean and IQM with 95% stratified-bootstrap intervals (rliable).
+
+    Normalised where a reference is given. With `overall`, one more row per algorithm: IQM and mean over every task
+    and seed together, resampling seeds within each task (needs the same number of seeds on every task); skipped
+    when there is one task.
+    """
+    scores = normalised(scores, references)
     rows = []
     for task in sorted(scores):
-        low_ref, high_ref = (references or {}).get(task, (0.0, 1.0))
         for algo in sorted(scores[task]):
-            values = (scores[task][algo] - low_ref) / (high_ref - low_ref)
-            mean_ci, iqm_ci = bootstrap_ci(values, np.mean), bootstrap_ci(values, iqm)
-            rows.append(
-                {
-                    "task": task,
-                    "algo": algo,
-                    "seeds": len(values),
-                    "mean": float(values.mean()),
-                    "mean_ci": (float(mean_ci[0]), float(mean_ci[1])),
-                    "iqm": float(iqm(values)),
-                    "iqm_ci": (float(iqm_ci[0]), float(iqm_ci[1])),
-                }
-            )
+            rows.append(table_row(task, algo, scores[task][algo][:, None], reps))
+    if overall and len(scores) > 1:
+        for algo in sorted({algo for algos in scores.values() for algo in algos}):
+            per_task = {task: algos[algo] for task, algos in scores.items() if algo in algos}
+            if len(per_task) < len(scores):
+                missing = sorted(set(scores) - set(per_task))
+                raise ValueError(f"--aggregate: {algo} has no runs on {', '.join(missing)}")
+            counts = {task: len(values) for task, values in per_task.items()}
+            if len(set(counts.values())) != 1:
+                raise ValueError(f"--aggregate needs the same seed count on every task; {algo} has {counts}")
+            matrix = np.stack([per_task[task] for task in sorted(per_task)], axis=1)
+            rows.append(table_row("all tasks", algo, matrix, reps))
     return rows
 
 
-def markdown_table(rows: list[dict]) -> str:
+def table_row(task: str, algo: str, matrix: np.ndarray, reps: int) -> dict:
+    """One table row from a (seeds, tasks) matrix of final scores."""
+    points, intervals = {}, {}
+    for name, statistic in (("mean", mean_statistic), ("iqm", iqm_statistic)):
+        point, interval = interval_estimates({algo: matrix}, statistic, reps)
+        points[name], intervals[name] = float(point[algo][0]), tuple(float(x) for x in interval[algo][:, 0])
+    return {
+        "task": task,
+        "algo": algo,
+        "seeds": matrix.shape[0],
+        "mean": points["mean"],
+        "mean_ci": intervals["mean"],
+        "iqm": points["iqm"],
+        "iqm_ci": intervals["iqm"],
+    }
+
+
+def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, reps: int = 10_000) -> list[dict]:
+    """P(X's final score > Y's) per task where both ran, and over those tasks together, with 95% intervals (rliable).
+
+    rliable's probability of improvement: the Mann-Whitney statistic per task (ties count half), averaged over
+    tasks; the interval resamples each algorithm's seeds within each task independently.
+    """
+    tasks = sorted(task for task, algos in scores.items() if x in algos and y in algos)
+    if not tasks:
+        raise ValueError(f"--compare {x} {y}: no task has runs of both")
+    rows = []
+    groups = [(task, [task]) for task in tasks] + ([("all tasks", tasks)] if len(tasks) > 1 else [])
+    for label, group in groups:
+        xs = [scores[task][x] for task in group]
+        ys = [scores[task][y] for task in group]
+        if len({len(v) for v in xs}) != 1 or len({len(v) for v in ys}) != 1:
+            print(f"--compare: no '{label}' row, the seed counts differ between tasks")
+            continue  # rliable needs a (seeds, tasks) matrix per algorithm; the per-task rows still cover it
+        pair = {f"{x},{y}": [np.stack(xs, axis=1), np.stack(ys, axis=1)]}
+        point, interval = interval_estimates(pair, improvement_statistic, reps)
+        low, high = interval[f"{x},{y}"][:, 0]
+        rows.append({"task": label, "x": x, "y": y, "p": float(point[f"{x},{y}"][0]), "ci": (float(low), float(high))})
+    return rows
+
+
+def markdown_table(rows: list[dict], improvements: list[dict] | None = None) -> str:
     lines = ["| task | algorithm | seeds | mean [95% CI] | IQM [95% CI] |", "|-|-|-|-|-|"]
     for row in rows:
         lines.append(
@@ -119,6 +228,10 @@ def markdown_table(rows: list[dict]) -> str:
             f"[{row['mean_ci'][0]:.3f}, {row['mean_ci'][1]:.3f}] | {row['iqm']:.3f} "
             f"[{row['iqm_ci'][0]:.3f}, {row['iqm_ci'][1]:.3f}] |"
         )
+    if improvements:
+        x, y = improvements[0]["x"], improvements[0]["y"]
+        lines += ["", f"| task | P({x} > {y}) [95% CI] |", "|-|-|"]
+        lines += [f"| {r['task']} | {r['p']:.2f} [{r['ci'][0]:.2f}, {r['ci'][1]:.2f}] |" for r in improvements]
     return "\n".join(lines)
 
 
@@ -146,7 +259,7 @@ def plot(
     hline_label: str = "",
     title: str = "",
 ) -> list[Path]:
-    """One panel per task, mean and 95% bootstrap band per algorithm; writes ``out``.png and ``out``.pdf.
+    """One panel per task, mean and 95% stratified-bootstrap band per algorithm; writes ``out``.png and ``out``.pdf.
 
     `hline` is one reference level for every panel or a level per task (e.g. each task's random-policy return).
     """
@@ -163,8 +276,9 @@ def plot(
     for ax, task in zip(axes[0], tasks, strict=True):
         for algo in sorted(curves[task]):
             grid, values = on_grid(curves[task][algo])
-            low, high = bootstrap_ci(values, np.mean)
-            ax.plot(grid, values.mean(0), color=colours[algo], label=f"{algo} ({len(values)} seeds)")
+            point, interval = interval_estimates({algo: values[:, None, :]}, curve_statistic, reps=2000)
+            low, high = interval[algo]
+            ax.plot(grid, point[algo], color=colours[algo], label=f"{algo} ({len(values)} seeds)")
             ax.fill_between(grid, low, high, color=colours[algo], alpha=0.2, linewidth=0)
         level = hline.get(task) if isinstance(hline, dict) else hline
         if level is not None:
@@ -223,9 +337,20 @@ def parse_hlines(entries: list[str] | None, tasks: list[str]) -> float | dict[st
     return levels
 
 
+def parse_renames(entries: list[str]) -> dict[str, str]:
+    """``OLD=NEW`` entries (relabel an algorithm in the figure and table)."""
+    renames = {}
+    for entry in entries:
+        old, sep, new = entry.partition("=")
+        if not sep or not old or not new:
+            raise ValueError(f"--rename {entry!r} must look like 'OLD=NEW' (e.g. 'DPO=d_target 0.1')")
+        renames[old] = new
+    return renames
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m cleandpo.plot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("root", type=Path, help="a cleandpo.benchmark results folder")
+    parser.add_argument("root", type=Path, help="a cleandpo.benchmark --out or --results folder (e.g. results/mpe)")
     parser.add_argument("--metric", default="charts/episodic_return")
     parser.add_argument("--out", type=Path, help="figure path without suffix (default ROOT/<metric>)")
     parser.add_argument(
@@ -235,20 +360,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--title", default="")
     parser.add_argument("--final-fraction", type=float, default=0.1, help="share of each run's last points scored")
     parser.add_argument("--reference", nargs="*", default=[], help="'TASK=LOW,HIGH' to normalise the table")
+    parser.add_argument("--tasks", nargs="+", help="only these tasks (folder names)")
+    parser.add_argument("--algos", nargs="+", help="only these algorithms (folder names)")
+    parser.add_argument("--rename", nargs="+", default=[], help="'OLD=NEW': an algorithm's label in figure and table")
+    parser.add_argument("--aggregate", action="store_true", help="add each algorithm's IQM over all tasks and seeds")
+    parser.add_argument("--compare", nargs=2, metavar=("X", "Y"), help="add P(X's final score > Y's), with its CI")
+    parser.add_argument("--reps", type=int, default=10_000, help="bootstrap resamples for the table's intervals")
     parser.add_argument("--marl-eval", type=Path, help="also write marl-eval JSON here")
     args = parser.parse_args(argv)
     if not 0 < args.final_fraction <= 1:
         parser.error(f"--final-fraction must be in (0, 1], got {args.final_fraction}")
+    if args.reps < 100:
+        parser.error(f"--reps must be >= 100 for a meaningful 95% interval, got {args.reps}")
     try:
         references = parse_references(args.reference)
-        curves = load_curves(args.root, args.metric)
+        renames = parse_renames(args.rename)
+        curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames)
         hline = parse_hlines(args.hline, sorted(curves))
+        unknown = sorted(set(references) - set(curves))
+        if unknown:
+            raise ValueError(f"--reference {', '.join(unknown)}: not a task here; tasks: {', '.join(sorted(curves))}")
+        algos = {algo for per_task in curves.values() for algo in per_task}
+        for name in args.compare or []:
+            if name not in algos:
+                raise ValueError(f"--compare {name!r}: no such algorithm; there: {', '.join(sorted(algos))}")
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or args.root / args.metric.replace("/", "_")
     for path in plot(curves, args.metric, out, hline, args.hline_label, args.title):
         print(f"wrote {path}")
-    table = markdown_table(aggregate_table(final_scores(curves, args.final_fraction), references))
+    scores = final_scores(curves, args.final_fraction)
+    try:
+        rows = aggregate_table(scores, references, args.reps, args.aggregate)
+    except ValueError as error:
+        parser.error(str(error))
+    improvements = improvement_rows(normalised(scores, references), *args.compare, args.reps) if args.compare else None
+    table = markdown_table(rows, improvements)
     table_path = out.parent / f"{out.name}_table.md"  # beside the figure, never over a page of the same name
     table_path.write_text(table + "\n")
     print(table)
