@@ -219,7 +219,7 @@ def test_bad_arguments_raise_clear_errors(kwargs, match):
 def test_reset_before_step_and_full_reset_first():
     sub = SubprocessBatchedEnv([HOPPER] * 2, num_workers=1)
     try:
-        with pytest.raises(ValueError, match="reset"):
+        with pytest.raises(RuntimeError, match="before reset"):
             sub.step({a: np.zeros((2, 1), np.float32) for a in sub.possible_agents})
         with pytest.raises(ValueError, match=r"copies \[1\] were never reset"):
             sub.reset(env_mask=np.array([True, False]))
