@@ -244,9 +244,10 @@ def sidecar(run_folder: Path, scalars: Scalars, rows: int) -> dict:
         commit, dirty = git_commit(Path(command[1]))
         commit_source = "at export (the run's launch did not record one)"
     attempts = record.get("attempts", [])
-    wall = sum(a["seconds"] for a in attempts if a.get("seconds") is not None) if attempts else None
-    if wall is None:
-        wall = event_wall_seconds(run_folder) if any(run_folder.glob("runs/*/events.*")) else None
+    # the logs' own span covers attempts that were killed before they could record their end
+    wall = event_wall_seconds(run_folder) if any(run_folder.glob("runs/*/events.*")) else None
+    if wall is None and attempts:
+        wall = sum(attempt.get("seconds") or 0.0 for attempt in attempts)
     args = checkpoint_args(run_folder)
     if args is None and any(run_folder.glob("runs/*/events.*")):
         args = read_hyperparameters(run_folder) or None
@@ -256,7 +257,7 @@ def sidecar(run_folder: Path, scalars: Scalars, rows: int) -> dict:
             "git_commit": commit,
             "git_dirty": dirty,
             "git_commit_recorded": commit_source if commit else None,
-            "wall_seconds": None if wall is None else round(wall, 1),
+            "wall_seconds": None if wall is None else round(wall, 1),  # first to last log entry, summed over attempts
             "global_step": max((max(points) for points in scalars.values() if points), default=None),
             "rows": rows,
             "logged_steps": len({step for points in scalars.values() for step in points}),

@@ -1,6 +1,8 @@
-"""cleandpo.benchmark and cleandpo.plot: run expansion, a real tiny benchmark, figures, and aggregates by hand."""
+"""cleandpo.benchmark and cleandpo.plot: run expansion, a real tiny benchmark, figures, and rliable's aggregates
+against brute-force computations."""
 
 import csv
+import itertools
 import json
 import os
 import subprocess
@@ -39,7 +41,12 @@ def test_expand_makes_one_run_per_algo_task_seed(tmp_path):
         "2",
         "--exp-name",
         "IPPO-KL",
+        "--save-model",  # every run is resumable, on one torch thread
+        "--torch-threads",
+        "1",
     ]
+    (with_interval,) = benchmark.expand([f"DPO={DPO}"], ["default="], [1], tmp_path, save_interval=7)
+    assert with_interval.command[-2:] == ["--save-interval", "7"]
 
 
 @pytest.mark.parametrize(
@@ -50,6 +57,7 @@ def test_expand_makes_one_run_per_algo_task_seed(tmp_path):
         (["DPO=algos/nope.py"], "does not exist"),
         ([f"a/b={DPO}"], "must not contain '/'"),
         (["DPO=--seed 1"], "must start with a script path"),
+        ([f"DPO={DPO} --no-save-model"], "must save checkpoints to be resumable"),
     ],
 )
 def test_expand_rejects_bad_entries(algos, message, tmp_path):
@@ -136,7 +144,32 @@ def write_run(root: Path, task: str, algo: str, seed: int, values: list[float]) 
         writer.writerow(("charts/SPS", 100, 1234.0))
 
 
-def test_aggregates_match_a_hand_computation(tmp_path):
+def exact_bootstrap(matrix: np.ndarray, statistic) -> np.ndarray:
+    """The statistic over every equally likely stratified resample (seeds with replacement within each task)."""
+    seeds, tasks = matrix.shape
+    per_task = [list(itertools.product(range(seeds), repeat=seeds)) for _ in range(tasks)]
+    stats = [
+        statistic(np.stack([matrix[list(rows), task] for task, rows in enumerate(choice)], axis=1))
+        for choice in itertools.product(*per_task)
+    ]
+    return np.sort(np.array(stats))
+
+
+def brute_iqm(matrix: np.ndarray) -> float:
+    """The mean of the middle half of all scores, as in the rliable paper (25% trimmed from each end)."""
+    values = np.sort(matrix.ravel())
+    cut = int(0.25 * len(values))
+    return values[cut : len(values) - cut].mean()
+
+
+def assert_interval_matches(interval: tuple[float, float], exact: np.ndarray) -> None:
+    """The 95% percentile interval lies within the exact bootstrap distribution's 1-5% and 95-99% quantiles."""
+    low, high = interval
+    assert np.quantile(exact, 0.01) <= low <= np.quantile(exact, 0.05), (low, np.quantile(exact, [0.01, 0.05]))
+    assert np.quantile(exact, 0.95) <= high <= np.quantile(exact, 0.99), (high, np.quantile(exact, [0.95, 0.99]))
+
+
+def test_aggregates_match_a_brute_force_computation(tmp_path):
     # final score = mean of the last 10% of points (here the last point of 10) per seed
     finals = [3.0, 1.0, 10.0, 2.0]
     for seed, final in enumerate(finals, 1):
@@ -145,13 +178,45 @@ def test_aggregates_match_a_hand_computation(tmp_path):
     curves = plot.load_curves(tmp_path, "charts/episodic_return")
     scores = plot.final_scores(curves, final_fraction=0.1)
     np.testing.assert_allclose(sorted(scores["spread"]["DPO"]), [1.0, 2.0, 3.0, 10.0])
-    rows = plot.aggregate_table(scores, references={"spread": (0.0, 2.0)})
+    rows = plot.aggregate_table(scores, references={"spread": (0.0, 2.0)}, reps=5000)
     dpo_row = next(row for row in rows if row["algo"] == "DPO")
+    normalised = np.array(finals)[:, None] / 2
     assert dpo_row["mean"] == pytest.approx((3 + 1 + 10 + 2) / 4 / 2)
     assert dpo_row["iqm"] == pytest.approx((2 + 3) / 2 / 2)  # middle two of [1, 2, 3, 10], normalised by 2
-    low, high = dpo_row["mean_ci"]
-    assert 0.5 <= low < dpo_row["mean"] < high <= 5.0  # inside the range of normalised values
-    assert plot.iqm(np.array([5.0, 1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 3.5])) == pytest.approx(np.mean([2, 3, 3.5, 4]))
+    assert_interval_matches(dpo_row["mean_ci"], exact_bootstrap(normalised, np.mean))
+    assert_interval_matches(dpo_row["iqm_ci"], exact_bootstrap(normalised, brute_iqm))
+    assert dpo_row["iqm_ci"][0] <= dpo_row["iqm"] <= dpo_row["iqm_ci"][1]
+    unknown = np.array([5.0, 1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 3.5])
+    assert plot.iqm_statistic(unknown[:, None])[0] == pytest.approx(np.mean([2, 3, 3.5, 4]))
+
+
+def test_aggregate_over_tasks_is_a_stratified_bootstrap(tmp_path):
+    # 3 seeds on 2 tasks: the exact stratified bootstrap has 27 x 27 equally likely resamples
+    table = {"a": [1.0, 4.0, 2.0], "b": [10.0, 6.0, 7.0]}
+    for task, finals in table.items():
+        for seed, final in enumerate(finals, 1):
+            write_run(tmp_path, task, "DPO", seed, [final])
+    scores = plot.final_scores(plot.load_curves(tmp_path, "charts/episodic_return"))
+    rows = plot.aggregate_table(scores, reps=5000, overall=True)
+    overall = next(row for row in rows if row["task"] == "all tasks")
+    matrix = np.array([table["a"], table["b"]]).T
+    assert overall["seeds"] == 3 and overall["iqm"] == pytest.approx(brute_iqm(matrix))
+    assert overall["mean"] == pytest.approx(matrix.mean())
+    assert_interval_matches(overall["mean_ci"], exact_bootstrap(matrix, np.mean))
+    write_run(tmp_path, "b", "DPO", 4, [3.0])
+    with pytest.raises(ValueError, match="same seed count on every task; DPO has"):
+        plot.aggregate_table(plot.final_scores(plot.load_curves(tmp_path, "charts/episodic_return")), overall=True)
+
+
+def test_probability_of_improvement_matches_counting_pairs(tmp_path):
+    for algo, finals in {"DPO": [1.0, 2.0, 3.0], "IPPO": [0.0, 2.0, 5.0]}.items():
+        for seed, final in enumerate(finals, 1):
+            write_run(tmp_path, "spread", algo, seed, [final])
+    scores = plot.final_scores(plot.load_curves(tmp_path, "charts/episodic_return"))
+    (row,) = plot.improvement_rows(scores, "DPO", "IPPO", reps=2000)
+    pairs = [(x > y) + 0.5 * (x == y) for x in [1, 2, 3] for y in [0, 2, 5]]  # 3 + 1.5 + 0 ... of 9 pairs
+    assert row["task"] == "spread" and row["p"] == pytest.approx(np.mean(pairs))
+    assert 0.0 <= row["ci"][0] <= row["p"] <= row["ci"][1] <= 1.0
 
 
 def test_curves_on_a_common_grid_interpolate_each_seed(tmp_path):
@@ -162,13 +227,27 @@ def test_curves_on_a_common_grid_interpolate_each_seed(tmp_path):
 
 
 def test_plot_errors_are_clear(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no <task>/<algo>/seed_<n>/scalars.csv"):
+    with pytest.raises(FileNotFoundError, match="no <task>/<algo>/seed_<n>/scalars.csv or"):
         plot.load_curves(tmp_path, "charts/episodic_return")
     write_run(tmp_path, "t", "a", 1, [1.0])
     with pytest.raises(ValueError, match="has no scalar 'charts/nope'"):
         plot.load_curves(tmp_path, "charts/nope")
     with pytest.raises(ValueError, match="TASK=LOW,HIGH"):
         plot.parse_references(["spread=1"])
+    with pytest.raises(ValueError, match="--algos nope: not under .*; there: a"):
+        plot.load_curves(tmp_path, "charts/episodic_return", algos=["nope"])
+    with pytest.raises(ValueError, match="must look like 'OLD=NEW'"):
+        plot.parse_renames(["DPO"])
+    write_run(tmp_path, "t", "b", 1, [float("nan")])
+    with pytest.raises(ValueError, match="holds non-finite values"):
+        plot.load_curves(tmp_path, "charts/episodic_return")
+
+
+def test_filters_and_renames_pick_and_relabel_runs(tmp_path):
+    for algo in ("DPO", "DPO-beta1", "IPPO"):
+        write_run(tmp_path, "spread", algo, 1, [1.0])
+    curves = plot.load_curves(tmp_path, "charts/episodic_return", algos=["DPO", "IPPO"], rename={"DPO": "d_target 0.1"})
+    assert set(curves["spread"]) == {"d_target 0.1", "IPPO"}
 
 
 @pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
