@@ -1,50 +1,24 @@
 # IPPO (PPO-clip per agent) on the MPE tasks (simple spread, line control, circle control); docs: docs/results/mpe.md
-import os
-import random
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from PIL import Image
-from torch.utils.tensorboard import SummaryWriter
 
 from cleandpo.envs import mpe
+from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 
 @dataclass
-class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (networks, action sampling and environment resets)"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda will be used when available"""
-    torch_threads: int = 1
-    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
-    wandb_project_name: str = "cleandpo"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
+class Args(ExperimentArgs):
+    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+
     capture_video: bool = False
     """whether to record episodes of env copy 0 as GIFs into `videos/{run_name}` (and to wandb when tracking)"""
     video_interval: int = 50
     """record the next episode of copy 0 every this many iterations (from the first)"""
-    save_model: bool = False
-    """save a checkpoint (networks, optimizers, RNG and env states) to `runs/{run_name}` periodically and at the end"""
-    save_interval: int = 50
-    """iterations between checkpoints when `--save-model` is on"""
-    resume: str | None = None
-    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
-    log_interval: int = 10
-    """print a progress line every this many iterations"""
 
     # Task
     env_id: str = "simple_spread"
@@ -101,45 +75,18 @@ class Args:
 
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
-    positive = ("learning_rate", "clip_coef", "max_grad_norm", "success_threshold")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in (
-        "save_interval",
-        "torch_threads",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "hidden_size",
-        "log_interval",
-        "video_interval",
-        "num_agents",
-        "episode_length",
-    ):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm", "success_threshold")
+    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size", "num_agents")
+    require(args, ">= 1", "episode_length", "video_interval")
     if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
         raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
-    for name in ("ent_coef", "collision_penalty"):
-        if getattr(args, name) < 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if args.vision is not None and not args.vision > 0:
-        raise ValueError(f"--vision must be > 0 (or None for the task's default), got {args.vision}")
+    require(args, ">= 0", "ent_coef", "collision_penalty")
+    require(args, "> 0", "vision")  # None: the task's default
     if args.env_id not in mpe.TASKS:
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: {', '.join(mpe.TASKS)}")
     if args.env_id == "line_control" and args.num_agents < 2:
         raise ValueError(f"--num-agents must be >= 2 for line_control, got {args.num_agents}")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise ValueError(
-            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
-        )
-    if args.total_timesteps < batch_size:
-        raise ValueError(
-            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
-        )
+    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -205,15 +152,6 @@ class Agents(nn.Module):
         return torch.log_softmax(self._run(self.actor, obs), dim=-1)
 
 
-def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
-    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
-    return norms
-
-
 def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
@@ -226,127 +164,21 @@ def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: fl
     return torch.max(pg_loss1, pg_loss2).mean(0)
 
 
-def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
-    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
-        bad = ~torch.isfinite(torch.as_tensor(array))
-        if bad.any():
-            index = tuple(torch.nonzero(bad)[0].tolist())
-            what = name if key is None else f"{name} of {key}"
-            raise FloatingPointError(
-                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
-                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
-            )
-
-
-def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
-    """Frames (H, W, 3) uint8 as a looping GIF; Pillow is all it needs (wandb's own encoder wants moviepy)."""
-    images = [Image.fromarray(frame) for frame in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-
-
-def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
-    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`."""
-    args = Args(**checkpoint["args"])
-    obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
-    num_actions = envs.single_action_spaces[envs.agents[0]].n
-    agents = Agents(len(envs.agents), obs_size, num_actions, args.hidden_size).to(device)
-    agents.load_state_dict(checkpoint["agents"])
-
-    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
-        with torch.no_grad():
-            logprobs = agents.get_logprobs(x)
-        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
-        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
-
-    return act
-
-
-def save_checkpoint(path: str, checkpoint: dict) -> None:
-    """Write then rename, so a kill never leaves a torn checkpoint."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(checkpoint, f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
-
-
-def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
-    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
-    try:
-        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
-    except Exception as error:
-        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
-    script = os.path.basename(__file__)
-    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
-        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
-    for key in ("agents",):  # a diverged run's weights or betas would only train on garbage
-        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
-        for tensor_name, tensor in saved_tensors:
-            if not torch.isfinite(tensor).all():
-                where = f"{key}.{tensor_name}" if tensor_name else key
-                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
-    saved = Args(**checkpoint["args"])
-    defaults = Args()
-    for name, value in vars(args).items():
-        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
-            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
-    saved.resume = path
-    if args.total_timesteps != defaults.total_timesteps:
-        saved.total_timesteps = args.total_timesteps
-    return checkpoint, saved
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint, args = load_checkpoint(args.resume, args)
-    check_args(args)
+    run = Run(Args, check_args, __file__)  # command line, --resume, checks, seeding
+    args = run.args
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
-    run_name = (
-        checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
-            resume="allow" if checkpoint else None,
-        )
-    # a resumed run drops whatever a killed run logged after its last checkpoint
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-        )
-
-    # TRY NOT TO MODIFY: seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = run.device
 
     # env setup
-    envs = make_env(args)
+    envs = run.make_env(make_env)
+    writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     agent_ids = envs.agents
     num_agents = len(agent_ids)
     obs_size = envs.single_observation_spaces[agent_ids[0]].shape[0]
     num_actions = envs.single_action_spaces[agent_ids[0]].n
-    if args.capture_video:
-        os.makedirs(f"videos/{run_name}", exist_ok=True)
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
@@ -370,23 +202,17 @@ if __name__ == "__main__":
     next_obs_np, _ = envs.reset(seed=args.seed)
     next_obs = to_tensor(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
-    if checkpoint:  # continue exactly where the saved run stood
-        agents.load_state_dict(checkpoint["agents"])
-        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
-        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
-        envs.set_state(checkpoint["envs"])
-        next_obs, next_done = checkpoint["next_obs"].to(device), checkpoint["next_done"].to(device)
-        global_step, start_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        print(
-            f"resumed {run_name} from {args.resume} at iteration {checkpoint['iteration']}, global_step {global_step}"
-        )
+    if run.saved:  # continue exactly where the saved run stood
+        saved = run.saved
+        agents.load_state_dict(saved["agents"])
+        actor_optimizer.load_state_dict(saved["actor_optimizer"])
+        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        envs.set_state(saved["envs"])
+        next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
+        global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
+        run.restore_rng()
     start_step = global_step  # SPS counts this process's steps only
-    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
-    video_frames: list[np.ndarray] | None = None  # frames of copy 0's episode being recorded, None when not recording
-    copy0_at_start = True  # copy 0 is at the first step of an episode: where a recording may begin
+    video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = success_rate = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
@@ -394,8 +220,7 @@ if __name__ == "__main__":
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             for optimizer in (actor_optimizer, critic_optimizer):
                 optimizer.param_groups[0]["lr"] = frac * args.learning_rate
-        if args.capture_video and (iteration - 1) % args.video_interval == 0 and not video_frames:
-            video_frames = []  # armed: recording starts at copy 0's next episode (one in progress is kept)
+        video.arm(iteration)
 
         rollout_start = time.time()
         episode_returns, episode_lengths, episode_successes, episode_distances = [], [], [], []
@@ -403,8 +228,7 @@ if __name__ == "__main__":
             global_step += args.num_envs
             obs[step] = next_obs
             dones[step] = next_done
-            if video_frames is not None and (video_frames or copy0_at_start):
-                video_frames.append(envs.env.render())
+            video.frame()
 
             # ALGO LOGIC: action logic
             with torch.no_grad():
@@ -433,13 +257,7 @@ if __name__ == "__main__":
             episode_lengths += infos["episode_length"][done].tolist()
             episode_successes += infos["success"][done].tolist()
             episode_distances += infos["matched_distance"][done].mean(1).tolist()
-            copy0_at_start = bool(done[0])
-            if video_frames and copy0_at_start:  # the last frame (after the final move) is lost to the auto-reset
-                video_path = f"videos/{run_name}/step_{global_step}.gif"
-                save_gif(video_frames, video_path, envs.env.metadata["render_fps"])
-                if args.track:
-                    wandb.log({"videos/episode": wandb.Video(video_path, caption=f"global_step {global_step}")})
-                video_frames = None
+            video.stepped(bool(done[0]), global_step)
 
         if episode_returns:
             mean_return, success_rate = np.mean(episode_returns), np.mean(episode_successes)
@@ -491,14 +309,14 @@ if __name__ == "__main__":
                     # calculate approx_kl http://joschu.net/blog/kl-approx.html
                     approx_kl = ((ratio - 1) - logratio).mean()
                     clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
-                    mb_kl = categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
 
                 mb_advantages = b_advantages[mb_inds]
                 if args.norm_adv:
                     mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
 
-                # Policy loss: PPO-clip, per agent
-                pg_loss = ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
+                # Policy loss, per agent
+                kl = categorical_kl(mb_old_logprobs, new_logprobs)
+                pg_loss, mb_kl = ppo_policy_loss(ratio, mb_advantages, args.clip_coef), kl.detach().mean(0)
 
                 # Value loss, per agent
                 v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
@@ -511,18 +329,10 @@ if __name__ == "__main__":
                 actor_optimizer.zero_grad()
                 critic_optimizer.zero_grad()
                 loss.backward()
-                check_finite(
-                    "actor gradient norm",
-                    clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
-                check_finite(
-                    "critic gradient norm",
-                    clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
+                actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
+                check_finite("actor gradient norm", actor_norms, iteration, global_step)
+                critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
+                check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 actor_optimizer.step()
                 critic_optimizer.step()
 
@@ -548,33 +358,16 @@ if __name__ == "__main__":
                 flush=True,
             )
 
-        if args.save_model and (iteration % args.save_interval == 0 or iteration == args.num_iterations):
-            save_checkpoint(
-                model_path,
-                {
-                    "script": os.path.basename(__file__),
-                    "script_path": os.path.abspath(__file__),
-                    "args": vars(args),
-                    "run_name": run_name,
-                    "wandb_id": wandb.run.id if args.track else None,
-                    "iteration": iteration,
-                    "global_step": global_step,
-                    "agents": agents.state_dict(),
-                    "actor_optimizer": actor_optimizer.state_dict(),
-                    "critic_optimizer": critic_optimizer.state_dict(),
-                    "envs": envs.get_state(),
-                    "next_obs": next_obs,
-                    "next_done": next_done,
-                    "rng": {
-                        "python": random.getstate(),
-                        "numpy": np.random.get_state(),
-                        "torch": torch.get_rng_state(),
-                    },
-                },
+        if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
+            run.save(
+                agents=agents.state_dict(),
+                actor_optimizer=actor_optimizer.state_dict(),
+                critic_optimizer=critic_optimizer.state_dict(),
+                envs=envs.get_state(),
+                next_obs=next_obs,
+                next_done=next_done,
             )
 
-    if args.save_model:
-        print(f"model saved to {model_path}")
     print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
     envs.close()
-    writer.close()
+    run.close()

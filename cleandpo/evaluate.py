@@ -1,7 +1,9 @@
 """Evaluate a saved checkpoint: ``python -m cleandpo.evaluate CHECKPOINT --episodes 32 [--stochastic] [--video]``.
 
-The checkpoint names the script that wrote it; that script's own `make_env(args)` and `evaluation_policy(checkpoint,
-envs, device)` rebuild the environment and the agents, so evaluation runs exactly the code that trained. Prints the
+The checkpoint names the script that wrote it (a file name such as ``dpo_mpe.py``), found in the ``algos/`` folder of
+the repository cleandpo is installed from, in the current folder or its ``algos/``, or given with ``--script``; its
+own `make_env(args)` and `evaluation_policy(checkpoint, envs, device)` (or, for scripts with categorical policies,
+its `Agents`) rebuild the environment and the agents, so evaluation runs exactly the code that trained. Prints the
 mean team return with a 95% confidence interval, the success or win rate where the task reports one, and, on the
 stochastic game, the exact return of the policy. ``--video`` saves copy 0's episodes as a GIF (tasks that render).
 """
@@ -11,28 +13,70 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
 import numpy as np
 
+import cleandpo
+from cleandpo.run import check_files, saved_args
+
 RATE_INFOS = {"success": "success_rate", "battle_won": "win_rate"}
+
+
+def script_candidates(name: str) -> list[Path]:
+    """Where a script called `name` is looked for: beside the package's repository, then the current folder."""
+    repository = Path(cleandpo.__file__).resolve().parent.parent
+    return [repository / "algos" / name, Path.cwd() / name, Path.cwd() / "algos" / name]
 
 
 def load_script(checkpoint: dict, script: str | None) -> ModuleType:
     """Import the script that wrote `checkpoint` (or `script`) as a module; its training loop does not run."""
-    path = Path(script or checkpoint.get("script_path", ""))
-    if not path.is_file():
-        raise ValueError(
-            f"the script that wrote this checkpoint ({checkpoint.get('script_path')!r}) is missing; pass --script PATH"
-        )
+    name = str(checkpoint.get("script", ""))
+    if script is not None:
+        path = Path(script)
+        if not path.is_file():
+            raise ValueError(f"--script {script!r} is not a file")
+    else:
+        if not name.endswith(".py") or Path(name).name != name:
+            raise ValueError(f"the checkpoint names no script (found {name!r}); pass --script PATH")
+        found = [candidate for candidate in script_candidates(name) if candidate.is_file()]
+        if not found:
+            looked = ", ".join(str(candidate.parent) for candidate in script_candidates(name))
+            raise ValueError(
+                f"the script {name!r} that wrote this checkpoint is in none of {looked}; pass --script PATH"
+            )
+        path = found[0]
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    for name in ("Args", "make_env", "evaluation_policy"):
-        if not hasattr(module, name):
-            raise ValueError(f"{path} has no `{name}`; it cannot be evaluated by cleandpo.evaluate")
+    for attribute in ("Args", "make_env"):
+        if not hasattr(module, attribute):
+            raise ValueError(f"{path} has no `{attribute}`; it cannot be evaluated by cleandpo.evaluate")
+    if not hasattr(module, "evaluation_policy") and not hasattr(module, "Agents"):
+        raise ValueError(f"{path} has neither `evaluation_policy` nor `Agents`; it cannot be evaluated")
     return module
+
+
+def categorical_policy(module: ModuleType, checkpoint: dict, envs, device) -> Callable:
+    """The saved agents of a script with categorical policies (its `Agents(num_agents, obs, actions, hidden)` with
+    `get_logprobs`) as `act(obs, infos, greedy) -> actions`."""
+    import torch
+
+    obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
+    num_actions = envs.single_action_spaces[envs.agents[0]].n
+    agents = module.Agents(len(envs.agents), obs_size, num_actions, checkpoint["args"]["hidden_size"]).to(device)
+    agents.load_state_dict(checkpoint["agents"])
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
+        with torch.no_grad():
+            logprobs = agents.get_logprobs(x)
+        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
+        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
+
+    return act
 
 
 def confidence_interval(values: np.ndarray, confidence_z: float = 1.96) -> tuple[float, float]:
@@ -61,14 +105,18 @@ def evaluate(
     if not isinstance(checkpoint, dict) or "args" not in checkpoint:
         raise ValueError(f"{path!r} is not a cleandpo checkpoint (no saved args)")
     module = load_script(checkpoint, script)
-    args = module.Args(**checkpoint["args"])
+    args = saved_args(checkpoint, module.Args, path=path)
+    check_files(checkpoint, args, [name for name in checkpoint.get("file_sha256", {})], path)
     if video is not None:
         if not hasattr(args, "capture_video"):
             raise ValueError(f"{module.__name__} has no rendering (no --capture-video option); drop --video")
         args.capture_video = True
     envs = module.make_env(args)
     device = torch.device("cpu")
-    act = module.evaluation_policy(checkpoint, envs, device)
+    if hasattr(module, "evaluation_policy"):
+        act = module.evaluation_policy(checkpoint, envs, device)
+    else:
+        act = categorical_policy(module, checkpoint, envs, device)
     torch.manual_seed(seed)
     obs, infos = envs.reset(seed=seed)
     returns, rates, frames = [], {}, []
@@ -111,7 +159,7 @@ def exact_return(module: ModuleType, checkpoint: dict, envs, greedy: bool) -> fl
     import torch
 
     game = envs.env.game
-    args = module.Args(**checkpoint["args"])
+    args = saved_args(checkpoint, module.Args)
     agents = module.Agents(game.num_agents, game.num_states, game.num_actions, args.hidden_size)
     agents.load_state_dict(checkpoint["agents"])
     table = module.policy_table(agents, game.num_states, game.num_agents, torch.device("cpu"))

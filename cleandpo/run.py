@@ -1,0 +1,645 @@
+"""The run lifecycle every script in ``algos/`` shares: the plumbing no researcher changes when copying a script.
+
+A script keeps its algorithm (Args, env factory, networks, rollout, GAE, loss, update, beta rule, logging) and calls
+this module for the rest: parsing and checking the command line (every argument error is one line on stderr naming
+the option and value, exit status 2, before anything is written), the run folder (unique, exclusively created, always
+inside ``runs/``), TensorBoard with the hyperparameter table, wandb (imported only with ``--track``), seeding and
+torch threads, the versioned checkpoint (atomic write), ``--resume`` (options typed on the command line are applied
+where safe, refused otherwise), hashes of input files such as ``--game-path``, the finite checks, per-agent gradient
+clipping, GIFs, and Ctrl-C (one line saying where the run stopped, where its log is and its last checkpoint; with
+``--save-model`` the iteration in progress ends and is saved first).
+
+The pattern a script follows (this is dpo_mpe.py, shortened)::
+
+    from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
+
+    @dataclass
+    class Args(ExperimentArgs):     # exp_name, seed, cuda, torch_threads, track, save_model, resume, ... come from here
+        env_id: str = "simple_spread"
+        ...
+
+    def check_args(args: Args) -> None:   # raise ValueError naming the option; Run prints it as one line, exit 2
+        require(args, "> 0", "learning_rate", "d_target")
+        ...
+
+    if __name__ == "__main__":
+        run = Run(Args, check_args, __file__, finite=("agents", "beta1", "beta2"))  # CLI, --resume, checks, seeding
+        args = run.args
+        args.batch_size = ...                       # fields filled at run time
+        envs = run.make_env(make_env)               # an env's ValueError is an argument error too (nothing written)
+        writer = run.open()                         # runs/NAME, wandb, TensorBoard + hyperparameters; prints the folder
+        agents, optimizers, betas = ...
+        global_step, start_iteration = 0, 1
+        if run.saved:                               # the checkpoint being resumed (a dict), else None
+            agents.load_state_dict(run.saved["agents"]) ...
+            global_step, start_iteration = run.saved["global_step"], run.saved["iteration"] + 1
+            run.restore_rng()                       # last: after everything that draws random numbers at start-up
+        for iteration in range(start_iteration, args.num_iterations + 1):
+            ...                                     # rollout, GAE, update, beta rule, logging
+            run.end_iteration(global_step, iteration, due=..., state=lambda: {"agents": agents.state_dict(), ...})
+        run.close()
+
+``Run.end_iteration`` saves (with ``--save-model``, when ``due``, or when Ctrl-C asked for a stop) the script's own
+state plus what this module adds: the format version, script name, args, run name, wandb id, iteration, global step,
+the RNG states and the sha256 of every input file named in ``files``. ``--resume`` checks all of it back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import io
+import os
+import random
+import re
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+CHECKPOINT_FORMAT = 1  # bump when the layout of what `Run.end_iteration` writes changes incompatibly
+# options a resumed run may change: they decide how long the run goes on, how often it reports or saves, where it is
+# tracked and how many threads compute it, never what it computes
+RESUME_MAY_CHANGE = (
+    "total_timesteps",
+    "save_model",
+    "save_interval",
+    "log_interval",
+    "torch_threads",
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+)
+SEED_MAX = 2**32 - 1  # numpy's limit
+
+A = TypeVar("A")
+
+
+@dataclass
+class ExperimentArgs:
+    """The experiment block every script's `Args` starts with (a script redeclares a field to change its default)."""
+
+    exp_name: str = ""
+    """the name of this experiment (empty: the script's file name)"""
+    seed: int = 1
+    """seed of the experiment (networks, action sampling and the environment)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when available"""
+    torch_threads: int = 1
+    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "cleandpo"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    save_model: bool = False
+    """save a checkpoint (networks, optimizers, RNG and env states) to `runs/{run_name}` periodically, at the end and
+    on Ctrl-C"""
+    save_interval: int = 50
+    """iterations between checkpoints when `--save-model` is on"""
+    resume: str | None = None
+    """continue the run of this checkpoint with its options; only how long it runs, how often it logs or saves and
+    where it is tracked may change"""
+    log_interval: int = 10
+    """print a progress line every this many iterations"""
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# argument checks
+
+
+def option(name: str) -> str:
+    """The command-line spelling of an Args field."""
+    return "--" + name.replace("_", "-")
+
+
+CONDITIONS: dict[str, Callable[[Any], bool]] = {
+    "> 0": lambda v: v > 0,
+    ">= 0": lambda v: v >= 0,
+    ">= 1": lambda v: v >= 1,
+    "> 1": lambda v: v > 1,
+    "in [0, 1]": lambda v: 0 <= v <= 1,
+}
+
+
+def require(args: Any, condition: str, *names: str) -> None:
+    """Raise `ValueError("--name must be CONDITION, got VALUE")` for the first field failing `condition`.
+
+    Conditions: "> 0", ">= 0", ">= 1", "> 1", "in [0, 1]". A None value (an optional option left unset) passes.
+    """
+    test = CONDITIONS[condition]
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and not test(value):  # written so that NaN fails every condition
+            raise ValueError(f"{option(name)} must be {condition}, got {value}")
+
+
+def check_experiment_args(args: ExperimentArgs) -> None:
+    """The checks of the experiment block, so that no script repeats them."""
+    if not 0 <= args.seed <= SEED_MAX:
+        raise ValueError(f"--seed must be in [0, 2**32 - 1] (numpy's seed range), got {args.seed}")
+    require(args, ">= 1", "torch_threads", "save_interval", "log_interval")
+
+
+def typed_options(argv: list[str], fields: Iterable[str]) -> set[str]:
+    """The Args fields the user wrote on the command line (`--name V`, `--name=V`, `--flag`, `--no-flag`)."""
+    fields = set(fields)
+    typed = set()
+    for word in argv:
+        if not word.startswith("--"):
+            continue
+        name = word[2:].split("=", 1)[0].replace("-", "_")
+        if name in fields:
+            typed.add(name)
+        elif name.startswith("no_") and name[3:] in fields:
+            typed.add(name[3:])
+    return typed
+
+
+def tyro_error_line(text: str) -> str:
+    """tyro's boxed error message as one line: its first paragraph, plus the suggestion where it made one."""
+    lines = [re.sub(r"^[\s│╭╰]+|[\s│╮╯]+$", "", line) for line in text.splitlines()]
+    paragraphs, current = [], []
+    for line in lines:
+        if not line or set(line) <= set("─╭╮╰╯ "):
+            if current:
+                paragraphs.append(" ".join(current))
+            current = []
+        elif not line.startswith(("─", "╭─", "╰─")):
+            current.append(line)
+    if current:
+        paragraphs.append(" ".join(current))
+    paragraphs = [p for p in paragraphs if not p.startswith(("For full helptext", "Argument helptext"))]
+    if not paragraphs:
+        return "invalid command line (see --help)"
+    message = paragraphs[0]
+    for paragraph in paragraphs[1:]:
+        if paragraph.startswith("Perhaps you meant:"):
+            suggestion = paragraph[len("Perhaps you meant:") :].split()[0]
+            message += f" (perhaps you meant {suggestion})"
+    return re.sub(r"\s+", " ", message) + "; see --help"
+
+
+def argument_error(message: str) -> None:
+    """The one way an argument error reaches the user: one line on stderr, exit status 2."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(2)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def file_sha256(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def save_checkpoint(path: str, checkpoint: dict) -> None:
+    """Write then rename, so a kill never leaves a torn checkpoint."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(f"{path}.tmp", "wb") as file:
+        torch.save(checkpoint, file)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(f"{path}.tmp", path)
+
+
+def non_finite_entry(value: Any, where: str = "") -> str | None:
+    """The name of the first tensor holding a NaN or inf inside `value` (nested dicts), None when all are finite."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = non_finite_entry(item, f"{where}.{key}" if where else str(key))
+            if found:
+                return found
+    elif isinstance(value, torch.Tensor | np.ndarray) and not torch.isfinite(torch.as_tensor(value)).all():
+        return where
+    return None
+
+
+BOOKKEEPING = ("format", "script", "args", "run_name", "wandb_id", "iteration", "global_step", "file_sha256", "rng")
+
+
+def load_checkpoint(path: str, script: str, finite: Iterable[str] | None = None) -> dict:
+    """A checkpoint written by `script` (a file name such as "dpo_mpe.py") whose `finite` entries hold no NaN or inf.
+
+    `finite` None: every entry the script saved except the environments' state.
+    """
+    try:
+        checkpoint = torch.load(path, weights_only=False, map_location="cpu")  # holds RNG states: trusted files only
+    except Exception as error:
+        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
+        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
+        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
+    version = checkpoint.get("format", 0)  # format 0: the scripts before this module, the same layout without hashes
+    if version > CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"--resume {path!r} has checkpoint format {version}, newer than this cleandpo reads ({CHECKPOINT_FORMAT})"
+        )
+    if finite is None:
+        finite = [key for key in checkpoint if key not in BOOKKEEPING and key != "envs"]
+    for key in finite:  # a diverged run's weights or betas would only train on garbage
+        where = non_finite_entry(checkpoint.get(key), key)
+        if where:
+            raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
+    return checkpoint
+
+
+def saved_args(checkpoint: dict, args_class: type[A], given: dict[str, Any] | None = None, path: str = "") -> A:
+    """The checkpoint's Args, refusing (one line, naming the options) a checkpoint from a script with other options.
+
+    `given` holds options typed on the command line: they may supply an option the checkpoint predates.
+    """
+    given = given or {}
+    saved = dict(checkpoint["args"])
+    fields = {field.name for field in dataclasses.fields(args_class)}
+    unknown = sorted(set(saved) - fields)
+    if unknown:
+        listed = ", ".join(f"{option(n)}={saved[n]!r}" for n in unknown)
+        raise ValueError(
+            f"{path!r} was saved by a version of {checkpoint['script']} with options this one does not have "
+            f"({listed}); it cannot be rebuilt here"
+        )
+    missing = sorted(fields - set(saved) - set(given))
+    if missing:
+        listed = ", ".join(option(n) for n in missing)
+        raise ValueError(
+            f"{path!r} was saved by a version of {checkpoint['script']} without {listed}; give each on the "
+            "command line to resume with that value"
+        )
+    return args_class(**{**saved, **{n: given[n] for n in fields - set(saved)}})
+
+
+def check_files(checkpoint: dict, args: Any, files: Iterable[str], path: str = "") -> None:
+    """Refuse input files (e.g. --game-path) whose content changed since the checkpoint was written."""
+    hashes = checkpoint.get("file_sha256", {})
+    for name in files:
+        file = getattr(args, name)
+        if file is None:
+            continue
+        if name not in hashes:
+            raise ValueError(
+                f"{path!r} holds no hash of its {option(name)} {file!r} (saved before cleandpo stored them): "
+                "cannot check it is the same file"
+            )
+        if not os.path.isfile(file):
+            raise ValueError(f"{option(name)} {file!r} of the saved run is missing")
+        now = file_sha256(file)
+        if now != hashes[name]:
+            raise ValueError(
+                f"{option(name)} {file!r} changed since {path!r} was saved (sha256 {hashes[name][:12]}... then, "
+                f"{now[:12]}... now): the saved agents were trained on another file"
+            )
+
+
+def resume_args(
+    checkpoint: dict, args_class: type[A], typed: dict[str, Any], path: str, may_change: Iterable[str]
+) -> A:
+    """The saved run's Args with the typed options that may change applied; any other typed difference is refused."""
+    saved = saved_args(checkpoint, args_class, typed, path)
+    may_change = set(may_change) | {"resume"}
+    saved_names = checkpoint["args"]
+    differing = [n for n, v in typed.items() if n not in may_change and n in saved_names and v != getattr(saved, n)]
+    if differing:
+        listed = ", ".join(f"{option(n)} {getattr(saved, n)!r} (not {typed[n]!r})" for n in differing)
+        changeable = ", ".join(option(n) for n in sorted(may_change - {"resume"}))
+        raise ValueError(
+            f"--resume {path!r}: the saved run has {listed}; a resumed run keeps its options (only {changeable} "
+            "may change): drop them, or start a new run"
+        )
+    for name in may_change:
+        if name in typed:
+            setattr(saved, name, typed[name])
+    saved.resume = path
+    step = checkpoint["global_step"]
+    if saved.total_timesteps <= step:
+        told = "--total-timesteps" if "total_timesteps" in typed else "its --total-timesteps"
+        raise ValueError(
+            f"--resume {path!r}: {told} {saved.total_timesteps} is not beyond the saved global_step {step}; nothing "
+            f"is left to train (give --total-timesteps above {step} to extend the run)"
+        )
+    return saved
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# numerical checks shared by every script
+
+
+def check_finite(
+    name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int | None, global_step: int
+) -> None:
+    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
+    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
+        bad = ~torch.isfinite(torch.as_tensor(array))
+        if bad.any():
+            index = tuple(torch.nonzero(bad)[0].tolist())
+            what = name if key is None else f"{name} of {key}"
+            when = f"at global_step {global_step}"
+            if iteration is not None:
+                when = f"at iteration {iteration}, global_step {global_step}"
+            raise FloatingPointError(
+                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.numel()} entries) {when}"
+            )
+
+
+def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
+    """`nn.utils.clip_grad_norm_` applied to each agent's slice (leading axis) on its own; returns the norms before."""
+    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
+    for p in params:
+        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
+    return norms
+
+
+def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
+    """Frames (H, W, 3) uint8 as a looping GIF; Pillow is all it needs (wandb's own encoder wants moviepy)."""
+    from PIL import Image
+
+    images = [Image.fromarray(frame) for frame in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+
+
+class VideoRecorder:
+    """GIFs of env copy 0: armed every `interval` iterations, a recording starts at copy 0's next episode start."""
+
+    def __init__(self, run: Run, env: Any, enabled: bool, interval: int):
+        self.run, self.env, self.enabled, self.interval = run, env, enabled, interval
+        self.frames: list[np.ndarray] | None = None  # frames of the episode being recorded, None when not recording
+        self.at_start = True  # copy 0 is at the first step of an episode: where a recording may begin
+
+    def arm(self, iteration: int) -> None:
+        """At an iteration's start: arm a recording every `interval` iterations (one in progress is kept)."""
+        if self.enabled and (iteration - 1) % self.interval == 0 and not self.frames:
+            self.frames = []
+
+    def frame(self) -> None:
+        """Before each env step: the frame copy 0 shows, while recording."""
+        if self.frames is not None and (self.frames or self.at_start):
+            self.frames.append(self.env.render())
+
+    def stepped(self, copy0_done: bool, global_step: int) -> None:
+        """After each env step: an episode of copy 0 that ended is written (its last frame is lost to the reset)."""
+        self.at_start = copy0_done
+        if self.frames and copy0_done:
+            self.run.save_gif(self.frames, global_step, self.env.metadata["render_fps"])
+            self.frames = None
+
+
+def check_batches(args: Any) -> None:
+    """PPO-style scripts: the minibatches divide the batch, and the budget holds at least one iteration."""
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise ValueError(
+            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
+        )
+    if args.total_timesteps < batch_size:
+        raise ValueError(
+            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
+        )
+
+
+def safe_name(text: str) -> str:
+    """A single path component: anything but letters, digits, '.', '_', '-' becomes '_', and no '..'."""
+    return re.sub(r"\.{2,}", "_", re.sub(r"[^A-Za-z0-9._-]", "_", text)).strip(".") or "_"
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# the run
+
+
+class Run:
+    """One training run of a script: its arguments, folder, writer, tracking, checkpoints and interruption."""
+
+    def __init__(
+        self,
+        args_class: type,
+        check_args: Callable[[Any], None],
+        script_file: str,
+        finite: Iterable[str] | None = None,
+        files: Iterable[str] = (),
+        may_change_on_resume: Iterable[str] = RESUME_MAY_CHANGE,
+        argv: list[str] | None = None,
+    ):
+        """Parse the command line, apply `--resume`, check everything, seed; writes nothing (see `open`).
+
+        `finite`: checkpoint entries that must hold no NaN or inf to resume (default: every entry the script saved but
+        `envs`); `files`: Args fields naming input files whose sha256 the checkpoint keeps (resume and evaluation
+        refuse a changed file).
+        """
+        import tyro
+
+        self.script = os.path.basename(script_file)
+        self.finite, self.files = finite, tuple(files)
+        self.saved: dict | None = None
+        self.name = self.folder = self.model_path = None
+        self.writer = None
+        self.last_saved: tuple[str, int] | None = None
+        self.progress: tuple[int, int | None] | None = None  # (global_step, iteration) of the last finished iteration
+        self.stop_requested = False
+        self.wandb_id: str | None = None
+        argv = sys.argv[1:] if argv is None else argv
+        signal.signal(signal.SIGINT, self._on_interrupt)
+        captured = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(captured):
+                args = tyro.cli(args_class, args=argv)
+        except SystemExit as exit_:
+            if exit_.code in (0, None):  # --help
+                raise
+            argument_error(tyro_error_line(captured.getvalue()))
+        fields = [field.name for field in dataclasses.fields(args_class)]
+        typed = {name: getattr(args, name) for name in typed_options(argv, fields)}
+        try:
+            if args.resume is not None:
+                self.saved = load_checkpoint(args.resume, self.script, self.finite)
+                args = resume_args(self.saved, args_class, typed, args.resume, may_change_on_resume)
+                check_files(self.saved, args, self.files, args.resume)
+            if not args.exp_name:
+                args.exp_name = self.script[: -len(".py")] if self.script.endswith(".py") else self.script
+            check_experiment_args(args)
+            check_args(args)
+        except ValueError as error:
+            argument_error(str(error))
+        self.args = args
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        torch.set_num_threads(args.torch_threads)
+        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    def make_env(self, factory: Callable[[Any], A]) -> A:
+        """`factory(args)`; a ValueError from an environment port is the user's argument: one line, exit 2."""
+        try:
+            return factory(self.args)
+        except ValueError as error:
+            argument_error(str(error))
+
+    def open(self):
+        """Create runs/NAME (or reopen a resumed run's), start wandb when tracking; returns the TensorBoard writer."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        args = self.args
+        os.makedirs("runs", exist_ok=True)
+        if self.saved:
+            self.name = safe_name(self.saved["run_name"])
+            self.folder = os.path.join("runs", self.name)
+            os.makedirs(self.folder, exist_ok=True)
+        else:
+            base = "__".join(safe_name(str(part)) for part in (args.env_id, args.exp_name, args.seed, int(time.time())))
+            for attempt in range(1, 1000):  # exclusive create: two runs started in the same second get two folders
+                self.name = base if attempt == 1 else f"{base}__{attempt}"
+                self.folder = os.path.join("runs", self.name)
+                try:
+                    os.mkdir(self.folder)
+                    break
+                except FileExistsError:
+                    continue
+            else:
+                raise RuntimeError(f"could not create a fresh folder for {base} under runs/")
+        self.model_path = os.path.join(self.folder, f"{safe_name(args.exp_name)}.cleandpo_model")
+        if args.track:
+            import wandb
+
+            rng = random.getstate(), np.random.get_state(), torch.get_rng_state()
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=self.name,
+                save_code=True,
+                id=self.saved.get("wandb_id") if self.saved else None,  # a resumed run continues its wandb run
+                resume="allow" if self.saved else None,
+            )
+            random.setstate(rng[0]), np.random.set_state(rng[1]), torch.set_rng_state(rng[2])  # tracking draws none
+            self.wandb_id = wandb.run.id
+            signal.signal(signal.SIGINT, self._on_interrupt)  # ours again, whatever wandb installed
+        # a resumed run drops whatever a killed run logged after its last checkpoint
+        self.writer = SummaryWriter(self.folder, purge_step=self.saved["global_step"] + 1 if self.saved else None)
+        if self.saved:
+            self.last_saved = (args.resume, self.saved["global_step"])
+            self.progress = (self.saved["global_step"], self.saved.get("iteration"))
+            where = f"iteration {self.saved.get('iteration')}, " if self.saved.get("iteration") is not None else ""
+            print(f"resumed {self.name} from {args.resume} at {where}global_step {self.saved['global_step']}")
+        else:
+            self.writer.add_text(
+                "hyperparameters",
+                "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
+            )
+        saving = f"; checkpoints to {self.model_path}" if args.save_model else ""
+        print(f"logging to {self.folder} ({args.total_timesteps:,} joint steps){saving}", flush=True)
+        return self.writer
+
+    def restore_rng(self) -> None:
+        """Continue the saved run's random streams; call after everything that draws random numbers at start-up."""
+        rng = self.saved["rng"]
+        random.setstate(rng["python"])
+        np.random.set_state(rng["numpy"])
+        torch.set_rng_state(rng["torch"])
+
+    def checkpoint_now(self, global_step: int, iteration: int | None, last: bool, due: bool | None = None) -> bool:
+        """Call at the end of every iteration: records progress, and says whether to `save` now.
+
+        True with `--save-model` on the `last` iteration, when `due` (default: every `--save-interval` iterations)
+        or when Ctrl-C asked to stop; without a save, a requested stop happens here.
+        """
+        self.progress = (global_step, iteration)
+        if due is None:
+            due = iteration is not None and iteration % self.args.save_interval == 0
+        if self.args.save_model and (last or due or self.stop_requested):
+            return True
+        if self.stop_requested:
+            self._stop()
+        return False
+
+    def save(self, **state: Any) -> None:
+        """Write the checkpoint: `state` (the script's networks, optimizers, env state, ...) plus what resuming needs.
+
+        Added here: the format version, script name, args, run name, wandb id, iteration, global step, RNG states and
+        the sha256 of the input files named in `files`. A Ctrl-C that waited for this save stops the run afterwards.
+        """
+        global_step, iteration = self.progress
+        checkpoint = {
+            **state,
+            "format": CHECKPOINT_FORMAT,
+            "script": self.script,
+            "args": vars(self.args),
+            "run_name": self.name,
+            "wandb_id": self.wandb_id,
+            "iteration": iteration,
+            "global_step": global_step,
+            "file_sha256": {n: file_sha256(getattr(self.args, n)) for n in self.files if getattr(self.args, n)},
+            "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
+        }
+        save_checkpoint(self.model_path, checkpoint)
+        self.last_saved = (self.model_path, global_step)
+        if self.stop_requested:
+            self._stop()
+
+    def video_recorder(self, env: Any, enabled: bool, interval: int) -> VideoRecorder:
+        """Records copy 0's episodes as GIFs (see VideoRecorder); does nothing when not `enabled`."""
+        return VideoRecorder(self, env, enabled, interval)
+
+    def save_gif(self, frames: list[np.ndarray], global_step: int, fps: int) -> str:
+        """Write videos/NAME/step_N.gif (and log it to wandb when tracking); returns the path."""
+        folder = os.path.join("videos", self.name)
+        os.makedirs(folder, exist_ok=True)
+        path = os.path.join(folder, f"step_{global_step}.gif")
+        save_gif(frames, path, fps)
+        if self.args.track:
+            import wandb
+
+            wandb.log({"videos/episode": wandb.Video(path, caption=f"global_step {global_step}")})
+        return path
+
+    def close(self) -> None:
+        """Flush the log, say where the run's files are, and give Ctrl-C back its default."""
+        if self.writer is not None:
+            self.writer.close()
+        if self.last_saved and self.last_saved[0] == self.model_path:
+            print(f"model saved to {self.model_path}")
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def _on_interrupt(self, signum, frame) -> None:
+        # with --save-model and an iteration already done, finish the current one and save it (see end_iteration);
+        # a second Ctrl-C, or one with nothing to save, stops at once
+        if self.writer is not None and self.args.save_model and self.progress is not None and not self.stop_requested:
+            self.stop_requested = True
+            return
+        self._stop()
+
+    def _stop(self) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a further Ctrl-C must not break the flush below
+        if self.writer is None:
+            line = "interrupted before training started; nothing was written"
+        else:
+            self.writer.close()
+            total = f" of {self.args.total_timesteps}"
+            if self.progress is None:
+                done = "before its first iteration finished"
+            else:
+                step, iteration = self.progress
+                done = f"at global_step {step}{total}" + (f" (iteration {iteration} done)" if iteration else "")
+            if self.last_saved:
+                kept = f"last checkpoint {self.last_saved[0]} (global_step {self.last_saved[1]})"
+            else:
+                kept = "no checkpoint (--save-model keeps one)"
+            line = f"interrupted {done}; log in {self.folder}; {kept}"
+        print(line, file=sys.stderr, flush=True)
+        raise SystemExit(130)
