@@ -35,6 +35,21 @@ def check_seed(seed: Any) -> int | None:
     return None if seed is None else int(seed)
 
 
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
+
+
+def restore_rng(state: Any, what: str) -> np.random.Generator:
+    """A numpy Generator set to a saved ``bit_generator.state``, or a ValueError naming `what` (for set_state)."""
+    try:
+        if state["bit_generator"] not in _BIT_GENERATORS:
+            raise ValueError(f"unknown bit generator {state['bit_generator']!r}; valid: {list(_BIT_GENERATORS)}")
+        rng = np.random.Generator(getattr(np.random, state["bit_generator"])())
+        rng.bit_generator.state = state
+    except (TypeError, ValueError, KeyError, IndexError, OverflowError) as error:
+        raise ValueError(f"{what} is not a numpy generator state: {error}") from error
+    return rng
+
+
 def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], num_envs: int) -> AgentArrays:
     """Validate a batch of actions against each agent's single-copy action space and return them as arrays.
 
@@ -338,11 +353,11 @@ class LoopedParallelEnv(BatchedEnv):
         unable = sorted({type(env).__name__ for env in self.envs if not callable(getattr(env, "set_state", None))})
         if unable:
             raise NotImplementedError(f"{', '.join(unable)} has no set_state(): a saved state cannot be restored")
+        seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
         for env, copy_state in zip(self.envs, state["copies"], strict=True):
             env.set_state(copy_state)
         self._last_obs = [{a: np.array(o) for a, o in obs.items()} for obs in state["last_obs"]]
-        self._seed_rng = np.random.default_rng()
-        self._seed_rng.bit_generator.state = state["seed_rng"]
+        self._seed_rng = seed_rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def render(self):

@@ -29,7 +29,7 @@ from cleandpo.envs._mamujoco_partitions import (
     SCENARIOS,
     Scenario,
 )
-from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, stack_agent_infos
+from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, restore_rng, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -389,13 +389,17 @@ class MaMuJoCoEnv(ParallelEnv):
 
         Everything is checked before anything is changed, so a state that does not fit leaves the env as it was.
         """
+        self._apply_state(self._check_state(state))
+
+    def _check_state(self, state: Any) -> dict[str, Any]:
+        """The parts of a saved state, validated (ValueError naming the part otherwise); changes nothing."""
         required = {"scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state"}
         if not isinstance(state, dict) or not required <= state.keys():
             missing = sorted(required - state.keys()) if isinstance(state, dict) else sorted(required)
             raise ValueError(
                 f"not a MaMuJoCoEnv state (a dict from get_state()): a {type(state).__name__} lacking {missing}"
             )
-        if (state["scenario"], state["agent_conf"]) != (self.scenario, self.agent_conf):
+        if [state["scenario"], state["agent_conf"]] != [self.scenario, self.agent_conf]:
             raise ValueError(
                 f"the state is of {state['scenario']} {state['agent_conf']}; "
                 f"this env is {self.scenario} {self.agent_conf}"
@@ -427,25 +431,34 @@ class MaMuJoCoEnv(ParallelEnv):
             name: _finite_array(state["kinematics"].get(name), getattr(data, name).shape, f"saved body poses {name!r}")
             for name in _STEP_READS
         }
-        rng = None
-        if state["np_random"] is not None:
-            try:
-                rng = np.random.Generator(getattr(np.random, state["np_random"]["bit_generator"])())
-                rng.bit_generator.state = state["np_random"]
-            except (TypeError, KeyError, AttributeError, ValueError) as error:
-                raise ValueError(f"the state's np_random is not a numpy generator state: {error}") from error
+        rng = None if state["np_random"] is None else restore_rng(state["np_random"], "the state's np_random")
         saved_obs = None if state["state"] is None else _finite_array(state["state"], self.state_space.shape, "state")
+        seed = state.get("np_random_seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
+            raise ValueError(f"the state's np_random_seed must be None or an integer, got {seed!r}")
+        return {
+            "arrays": arrays,
+            "poses": poses,
+            "elapsed_steps": int(steps),
+            "rng": rng,
+            "seed": seed,
+            "agents": list(agents),
+            "state": saved_obs,
+        }
 
-        for name, values in arrays.items():
+    def _apply_state(self, checked: dict[str, Any]) -> None:
+        model, data = self.gym_env.model, self.gym_env.data
+        components = dict(_mujoco_components())
+        for name, values in checked["arrays"].items():
             mujoco.mj_setState(model, data, values, components[name])
         mujoco.mj_forward(model, data)  # derived quantities of the restored state, e.g. for rendering
-        for name, values in poses.items():
+        for name, values in checked["poses"].items():
             getattr(data, name)[:] = values
-        self.elapsed_steps = int(steps)
-        self.gym_env._np_random = rng  # the private field: the public property would create a generator if None
-        self.gym_env._np_random_seed = state.get("np_random_seed")
-        self.agents = list(state["agents"])
-        self._state = saved_obs
+        self.elapsed_steps = checked["elapsed_steps"]
+        self.gym_env._np_random = checked["rng"]  # the private field: the public property would create one if None
+        self.gym_env._np_random_seed = checked["seed"]
+        self.agents = checked["agents"]
+        self._state = checked["state"]
 
     def render(self) -> np.ndarray | None:
         return self.gym_env.render()
@@ -572,16 +585,18 @@ class BatchedMaMuJoCo(BatchedEnv):
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        if len(state["copies"]) != self.num_envs or state["obs"].shape != self._obs.shape:
-            raise ValueError(
-                f"saved state holds {len(state['copies'])} copies with observations {state['obs'].shape}; "
-                f"this env has {self.num_envs} with {self._obs.shape}"
-            )
-        for copy, copy_state in zip(self.copies, state["copies"], strict=True):
-            copy.set_state(copy_state)
-        self._obs = state["obs"].astype(np.float32, copy=True)
-        self._seed_rng = np.random.default_rng()
-        self._seed_rng.bit_generator.state = state["seed_rng"]
+        """Restore what `get_state` returned; every copy's state is checked before any copy changes."""
+        if not isinstance(state, dict) or not {"copies", "obs", "seed_rng"} <= state.keys():
+            raise ValueError(f"not a BatchedMaMuJoCo state (a dict with 'copies', 'obs', 'seed_rng'): {state!r:.80}")
+        if not isinstance(state["copies"], list | tuple) or len(state["copies"]) != self.num_envs:
+            raise ValueError(f"saved state must hold a list of {self.num_envs} copies' states")
+        obs = _finite_array(state["obs"], self._obs.shape, "the saved observations").astype(np.float32)
+        seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
+        checked = [copy._check_state(copy_state) for copy, copy_state in zip(self.copies, state["copies"], strict=True)]
+        for copy, copy_checked in zip(self.copies, checked, strict=True):
+            copy._apply_state(copy_checked)
+        self._obs, self._seed_rng = obs, seed_rng
+        self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def render(self) -> np.ndarray | None:
         return self.copies[0].render()

@@ -22,7 +22,7 @@ import gymnasium
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cleandpo.vector import BatchedEnv, ParallelView
+from cleandpo.vector import BatchedEnv, ParallelView, restore_rng
 
 TASKS = ("simple_spread", "line_control", "circle_control")
 
@@ -385,14 +385,7 @@ class MPEEnv(BatchedEnv):
         if state["rngs"] is not None:
             if not isinstance(state["rngs"], list | tuple) or len(state["rngs"]) != self.num_envs:
                 raise ValueError(f"saved 'rngs' must be a list of {self.num_envs} generator states (one per copy)")
-            rngs = []
-            for saved in state["rngs"]:
-                rng = np.random.default_rng()
-                try:
-                    rng.bit_generator.state = saved
-                except (TypeError, ValueError, KeyError) as error:
-                    raise ValueError(f"saved 'rngs' holds a value that is not a generator state: {error}") from error
-                rngs.append(rng)
+            rngs = [restore_rng(saved, f"saved 'rngs'[{i}]") for i, saved in enumerate(state["rngs"])]
         self.positions, self.velocities, self.landmarks = arrays["positions"], arrays["velocities"], arrays["landmarks"]
         self.t, self._rngs = t.astype(np.int64), rngs
         self._ever_reset = np.ones(self.num_envs, dtype=bool)

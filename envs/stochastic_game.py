@@ -13,6 +13,7 @@ caches it, and every copy of the environment refers to the same `StochasticGame`
 from __future__ import annotations
 
 import functools
+import math
 import os
 import zipfile
 from dataclasses import dataclass
@@ -21,7 +22,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_seed
+from cleandpo.vector import BatchedEnv, ParallelView, check_seed, restore_rng
 
 
 def _check_int(name: str, value: object, minimum: int) -> int:
@@ -156,11 +157,13 @@ class StochasticGame:
         num_agents = _check_int("num_agents", num_agents, 1)
         num_actions = _check_int("num_actions", num_actions, 2)
         horizon = num_states if horizon is None else _check_int("horizon (episode length)", horizon, 1)
-        table_bytes = 4 * num_states**2 * num_actions**num_agents  # the float32 transition table, (S, A^N, S)
-        if table_bytes > _memory_bytes():
+        # the float32 transition table (S, A^N, S), in log2 so that absurd sizes cost nothing to estimate
+        log2_bytes = 2 + 2 * math.log2(num_states) + num_agents * math.log2(num_actions)
+        if log2_bytes > math.log2(_memory_bytes()):
+            gib = 2.0 ** (log2_bytes - 30) if log2_bytes < 1000 else math.inf
             raise ValueError(
                 f"num_states={num_states}, num_agents={num_agents}, num_actions={num_actions} need a transition table "
-                f"of S^2 * A^N float32 = {table_bytes / 2**30:.3g} GiB, more than this machine's "
+                f"of S^2 * A^N float32 = {gib:.3g} GiB, more than this machine's "
                 f"{_memory_bytes() / 2**30:.0f} GiB; use fewer agents, actions or states"
             )
         return _generate_cached(seed, num_states, num_agents, num_actions, horizon)
@@ -247,6 +250,12 @@ class StochasticGameEnv(BatchedEnv):
             raise TypeError(f"game must be a StochasticGame, got {type(game).__name__}")
         self.game = game
         self.num_envs = _check_int("num_envs", num_envs, 1)
+        step_bytes = 16 * self.num_envs * game.num_states  # the one-hot observations and the transition rows' cdf
+        if step_bytes > _memory_bytes():
+            raise ValueError(
+                f"num_envs={num_envs} copies of a {game.num_states}-state game need about {step_bytes / 2**30:.3g} GiB "
+                f"per step, more than this machine's {_memory_bytes() / 2**30:.0f} GiB; use fewer copies"
+            )
         self.possible_agents = [f"agent_{i}" for i in range(game.num_agents)]
         self._observation_space = gymnasium.spaces.Box(0.0, 1.0, (game.num_states,), dtype=np.float32)
         self._action_space = gymnasium.spaces.Discrete(game.num_actions)
@@ -310,11 +319,7 @@ class StochasticGameEnv(BatchedEnv):
             if value.size and (value.min() < 0 or value.max() > high):
                 raise ValueError(f"saved {name!r} must lie in [0, {high}], got {value.tolist()}")
             checked[name] = value.astype(np.int64)
-        rng = np.random.default_rng()
-        try:
-            rng.bit_generator.state = state["rng"]
-        except (TypeError, ValueError, KeyError) as error:
-            raise ValueError(f"saved 'rng' is not a {type(rng.bit_generator).__name__} state: {error}") from error
+        rng = restore_rng(state["rng"], "saved 'rng'")
         self.states, self.t, self.rng = checked["states"], checked["t"], rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 

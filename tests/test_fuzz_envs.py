@@ -1,8 +1,10 @@
-"""Hypothesis fuzzing of every environment's PettingZoo contract with random seeds and random valid/invalid actions.
+"""Hypothesis fuzzing of every environment's API: random actions, constructor arguments and set_state inputs.
 
 Whatever the actions, an env must either step with well-formed output (observations inside their spaces' shapes and
 dtypes and finite, finite rewards, agents removed exactly when they terminate or truncate) or refuse the actions
-with a ValueError that leaves it usable; stepping after the episode ended must raise.
+with a ValueError that leaves it usable; stepping after the episode ended must raise. Whatever the constructor
+arguments, it builds an env that steps correctly or raises ValueError/TypeError. Whatever part of a saved state is
+replaced, `set_state` restores a working env or raises ValueError/TypeError and leaves the env unchanged.
 """
 
 import functools
@@ -10,7 +12,7 @@ import functools
 import gymnasium
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 
@@ -129,3 +131,149 @@ def test_env_contract_survives_random_actions(name, seed, plan):
         finished = {agent for agent in before if terms[agent] or truncs[agent]}
         assert set(env.agents) == set(before) - finished
         check_observations(env, obs)
+
+
+# --- constructor arguments and set_state inputs ---------------------------------------------------------------------
+
+# Values a hostile or careless user might pass for any argument: small and huge integers, negatives, floats, bools,
+# strings, None, NaN, arrays. Integers stay small where a valid value would build a large env (tables, MuJoCo).
+JUNK = st.one_of(
+    st.integers(-3, 8),
+    st.sampled_from([10**6, 10**9, 2**63, -(2**31), 0.5, 2.0, float("nan"), float("inf"), True, False, None]),
+    st.sampled_from(["", "x", "3x2", "simple_spread", "HalfCheetah", "obsk", "full_state"]),
+    st.just(np.zeros(2)),
+)
+
+CONSTRUCTORS = {
+    "stochastic_game": (
+        lambda **kw: __import__("cleandpo.envs.stochastic_game", fromlist=["x"]).batched_env(**kw),
+        {"num_envs": 2, "num_states": 4, "num_agents": 2, "num_actions": 3, "horizon": 5, "seed": 0},
+    ),
+    "mpe": (
+        lambda **kw: __import__("cleandpo.envs.mpe", fromlist=["x"]).batched_env(**kw),
+        {
+            "task": "line_control",
+            "num_envs": 2,
+            "num_agents": 3,
+            "episode_length": 5,
+            "vision": 1.0,
+            "collision_penalty": 0.0,
+            "success_threshold": 0.05,
+        },
+    ),
+    "mamujoco": (
+        lambda **kw: __import__("cleandpo.envs.mamujoco", fromlist=["x"]).batched_env(**kw),
+        {
+            "num_envs": 2,
+            "scenario": "Hopper",
+            "agent_conf": "3x1",
+            "agent_obsk": 1,
+            "observation_mode": "obsk",
+            "max_episode_steps": 5,
+        },
+    ),
+}
+
+
+def step_a_few_times(env, rng: np.random.Generator, steps: int = 6) -> None:
+    """Reset and step a batched env with valid actions through VectorEnv; outputs must be well formed."""
+    from cleandpo.vector import VectorEnv
+
+    envs = VectorEnv(env)
+    obs, _ = envs.reset(seed=0)
+    for _ in range(steps):
+        actions = {}
+        for agent, space in envs.single_action_spaces.items():
+            if isinstance(space, gymnasium.spaces.Discrete):
+                actions[agent] = rng.integers(space.start, space.start + space.n, envs.num_envs)
+            else:
+                actions[agent] = rng.uniform(space.low, space.high, (envs.num_envs, *space.shape)).astype(np.float32)
+        obs, rewards, _, _, infos = envs.step(actions)
+        for agent in envs.agents:
+            assert obs[agent].shape == (envs.num_envs, *envs.single_observation_spaces[agent].shape)
+            assert np.isfinite(obs[agent]).all() and np.isfinite(rewards[agent]).all()
+
+
+@pytest.mark.parametrize("family", list(CONSTRUCTORS))
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_constructors_build_a_working_env_or_refuse_clearly(family, data):
+    """Any argument replaced by junk: the env builds and steps correctly, or raises ValueError/TypeError at once."""
+    make, valid = CONSTRUCTORS[family]
+    changed = data.draw(st.lists(st.sampled_from(sorted(valid)), min_size=1, max_size=3, unique=True))
+    kwargs = {**valid, **{name: data.draw(JUNK, label=name) for name in changed}}
+    copies = kwargs["num_envs"]
+    # a million MuJoCo copies is a valid request that takes minutes to build, not a bad input
+    assume(family != "mamujoco" or not isinstance(copies, int) or copies <= 8)
+    try:
+        env = make(**kwargs)
+    except (ValueError, TypeError) as error:
+        assert str(error), f"{family}{kwargs}: an error without a message"
+        return
+    step_a_few_times(env, np.random.default_rng(0))
+
+
+def tree_equal(a, b) -> bool:
+    """Deep equality of nested dicts, lists and arrays (NaN equal to NaN), for comparing saved states."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(tree_equal(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return isinstance(b, list | tuple) and len(a) == len(b) and all(map(tree_equal, a, b))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b), equal_nan=np.asarray(a).dtype.kind == "f")
+    return a == b
+
+
+def paths(tree, prefix=()):
+    """Every key path of a nested dict/list state, leaves and inner nodes alike."""
+    yield prefix
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            yield from paths(value, (*prefix, key))
+    elif isinstance(tree, list) and len(tree) <= 4:
+        for i, value in enumerate(tree):
+            yield from paths(value, (*prefix, i))
+
+
+def replaced(tree, path, value):
+    if not path:
+        return value
+    head, rest = path[0], path[1:]
+    if isinstance(tree, dict):
+        return {**tree, head: replaced(tree[head], rest, value)}
+    return [replaced(item, rest, value) if i == head else item for i, item in enumerate(tree)]
+
+
+STATE_JUNK = st.one_of(
+    JUNK,
+    st.sampled_from([[], {}, [1, 2], {"a": 1}, np.full(3, np.nan), np.zeros((2, 2), np.int64), np.zeros(0)]),
+)
+
+
+@functools.cache
+def stepped_env(family):
+    make, valid = CONSTRUCTORS[family]
+    env = make(**valid)
+    step_a_few_times(env, np.random.default_rng(1), steps=3)
+    return env
+
+
+@pytest.mark.parametrize("family", list(CONSTRUCTORS))
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_set_state_accepts_or_refuses_without_changing_anything(family, data):
+    """A saved state with one part replaced by junk is restored (and the env works), or refused leaving it as it was."""
+    env = stepped_env(family)
+    saved = env.get_state()
+    path = data.draw(st.sampled_from(list(paths(saved))), label="path")
+    state = replaced(saved, path, data.draw(STATE_JUNK, label="value"))
+    try:
+        env.set_state(state)
+    except (ValueError, TypeError) as error:
+        assert str(error)
+        assert tree_equal(env.get_state(), saved), f"a refused state at {path} changed the env"
+        return
+    try:
+        step_a_few_times(env, np.random.default_rng(2), steps=2)
+    finally:
+        env.set_state(saved)  # the next example starts from the same state
