@@ -562,14 +562,14 @@ def run_submitit(runs: list[Run], todo: list[Run], args: argparse.Namespace) -> 
         print(f"not waiting; rerun this command to see what is done (submitit logs: {folder})")
         return 0
     started = last_report = time.time()
-    pending = dict(zip(todo, jobs, strict=True))
+    pending = list(zip(todo, jobs, strict=True))
     failed = 0
     while pending:
         time.sleep(min(args.progress_interval, 2.0))
-        for run, job in list(pending.items()):
+        for run, job in list(pending):
             if not job.done():
                 continue
-            del pending[run]
+            pending.remove((run, job))
             try:
                 _, code, seconds = job.result()
             except Exception as error:  # noqa: BLE001 - a failed job is reported, the others go on
@@ -580,7 +580,7 @@ def run_submitit(runs: list[Run], todo: list[Run], args: argparse.Namespace) -> 
             status = "ok" if code in (0, None) else f"FAILED (exit {code}, see {run.folder / 'stdout.log'})"
             print(f"{run.name}: {status} in {format_seconds(seconds)}", flush=True)
         if pending and time.time() - last_report >= args.progress_interval:
-            report(runs, list(pending), started)
+            report(runs, [run for run, _ in pending], started)
             last_report = time.time()
     report(runs, [], started)
     return failed
