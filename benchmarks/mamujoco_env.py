@@ -5,14 +5,14 @@ Single copy: raw ``gymnasium.make("HalfCheetah-v5")``, ours (HalfCheetah 3x2 and
 beforehand (so the figures measure the environments, not the sampling) and reset when an episode ends. Every env
 steps through the same pool of v5 actions (ours and mamujoco_v1 get it split into the agents' parts), so raw and ours
 follow the same trajectories and do the same physics. Many copies: 8 copies of ours (3x2, obsk 2) through
-`cleandpo.vector.VectorEnv` over `mamujoco.batched_env` (BatchedMaMuJoCo, what the training scripts use), over
-`LoopedParallelEnv` and over `SubprocessBatchedEnv` with 2 workers, against 8 raw v5 envs stepped in a loop. A joint
+`cleandpo.vector.VectorEnv` over `mamujoco.batched_env` (BatchedMaMuJoCo, what the training scripts use) and over
+`LoopedParallelEnv`, against 8 raw v5 envs stepped in a loop. A joint
 step is one step of all agents of one copy. The measurements alternate over rounds (in reverse order every other
 round); each round's rate is divided by the raw env's rate of the same round and the median of those ratios is
 reported, since on a shared machine the load drifts between rounds. First, the steadiest comparison of single
 copies: a lockstep run in which raw, ours and mamujoco_v1 take each action in turn, every step timed (`lockstep`).
 
-    python benchmarks/mamujoco_env.py [--seconds 1] [--rounds 10] [--copies 8] [--workers 2] [--extra-tasks Ant:4x2]
+    python benchmarks/mamujoco_env.py [--seconds 1] [--rounds 10] [--copies 8] [--extra-tasks Ant:4x2]
                                       [--lockstep-steps 20000]
 """
 
@@ -30,7 +30,6 @@ import numpy as np
 
 from cleandpo.envs import mamujoco
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
-from cleandpo.workers import SubprocessBatchedEnv
 
 POOL = 1000  # pre-drawn random actions, cycled
 CHUNK = 100  # steps between clock reads
@@ -172,8 +171,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     parser.add_argument("--rounds", type=int, default=10, help="alternating rounds; the median is reported")
-    parser.add_argument("--copies", type=int, default=8, help="copies for the Looped / Subprocess comparison")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes of SubprocessBatchedEnv")
+    parser.add_argument("--copies", type=int, default=8, help="copies for the batched / looped comparison")
     parser.add_argument(
         "--extra-tasks",
         nargs="*",
@@ -187,16 +185,10 @@ def main() -> None:
         help="steps of the lockstep comparison of single copies (every env steps each action in turn); 0 skips it",
     )
     args = parser.parse_args()
-    if (
-        args.seconds <= 0
-        or args.rounds < 1
-        or args.copies < 1
-        or not 1 <= args.workers <= args.copies
-        or args.lockstep_steps < 0
-    ):
+    if args.seconds <= 0 or args.rounds < 1 or args.copies < 1 or args.lockstep_steps < 0:
         parser.error(
-            f"need --seconds > 0, --rounds >= 1, --copies >= 1, 1 <= --workers <= --copies, --lockstep-steps >= 0; "
-            f"got {args.seconds}, {args.rounds}, {args.copies}, {args.workers}, {args.lockstep_steps}"
+            f"need --seconds > 0, --rounds >= 1, --copies >= 1, --lockstep-steps >= 0; "
+            f"got {args.seconds}, {args.rounds}, {args.copies}, {args.lockstep_steps}"
         )
     warnings.filterwarnings("ignore", category=DeprecationWarning)  # pettingzoo's notice on importing the reference
     from gymnasium_robotics import mamujoco_v1
@@ -206,7 +198,6 @@ def main() -> None:
     ref_2x3 = mamujoco_v1.parallel_env("HalfCheetah", "2x3", agent_obsk=2)
     make = functools.partial(mamujoco.parallel_env, "HalfCheetah", "3x2", 2)
     looped = LoopedParallelEnv([make] * args.copies)
-    subprocess = SubprocessBatchedEnv([make] * args.copies, num_workers=args.workers)
     tasks = {("HalfCheetah", "3x2"): ours_3x2}  # (scenario, agent_conf) -> our env at obsk 2
     for task in args.extra_tasks:
         scenario, _, agent_conf = task.partition(":")
@@ -223,9 +214,6 @@ def main() -> None:
         f"raw gymnasium, {args.copies} copies in a loop": lambda: raw_copies(args.seconds, args.copies),
         f"BatchedMaMuJoCo, {args.copies} copies": lambda: vector_loop(batched, args.seconds),
         f"LoopedParallelEnv, {args.copies} copies": lambda: vector_loop(looped, args.seconds),
-        f"SubprocessBatchedEnv, {args.copies} copies, {args.workers} workers": lambda: vector_loop(
-            subprocess, args.seconds
-        ),
     }
     for (scenario, agent_conf), env in list(tasks.items())[1:]:
         single[f"gymnasium {scenario}-v5 (raw)"] = functools.partial(raw_gymnasium, args.seconds, scenario)
@@ -251,13 +239,10 @@ def main() -> None:
                 print(f"{name:<34}{cost:>9.2f}{raw_cost / cost:>8.3f}{v1}")
         print()
     results: dict[str, list[tuple[float, float]]] = {name: [] for name in (*single, *vector)}
-    try:
-        for round_ in range(args.rounds):
-            measures = [*single.items(), *vector.items()]
-            for name, measure in measures if round_ % 2 == 0 else measures[::-1]:
-                results[name].append(measure())
-    finally:
-        subprocess.close()
+    for round_ in range(args.rounds):
+        measures = [*single.items(), *vector.items()]
+        for name, measure in measures if round_ % 2 == 0 else measures[::-1]:
+            results[name].append(measure())
     wall = {name: float(np.median([w for w, _ in values])) for name, values in results.items()}
     cpu = {name: float(np.median([c for _, c in values])) for name, values in results.items()}
 
