@@ -189,10 +189,20 @@ def without_plumbing(words: list[str]) -> list[str]:
     return kept
 
 
+def same_arguments(recorded: str, run: Run) -> bool:
+    """Whether a recorded command ran the run's script with its arguments, checkpoint and thread flags aside."""
+    now = shlex.split(results.portable_command(run.command))[1:]
+    return without_plumbing(shlex.split(results.portable_command(shlex.split(recorded)))[1:]) == without_plumbing(now)
+
+
 def mismatched_results(runs: list[Run]) -> list[str]:
-    """Runs whose results CSV was made with other script arguments than the ones given now."""
+    """Runs whose results CSV, or finished run folder, was made with other script arguments than the ones now."""
     bad = []
     for run in runs:
+        if (run.folder / "scalars.csv").exists():
+            recorded = results.recorded_command(run.folder)
+            if recorded and not same_arguments(shlex.join(recorded), run):
+                bad.append(f"{run.folder} ran {shlex.join(recorded)!r}, not {shlex.join(run.script_args)!r}")
         if run.result is None or not run.result.exists():
             continue
         meta_path = results.sidecar_path(run.result)
@@ -200,8 +210,7 @@ def mismatched_results(runs: list[Run]) -> list[str]:
             bad.append(f"{run.result} has no sidecar {meta_path.name}")
             continue
         recorded = json.loads(meta_path.read_text()).get("command") or ""
-        now = shlex.split(results.portable_command(run.command))[1:]
-        if without_plumbing(shlex.split(recorded)[1:]) != without_plumbing(now):
+        if not same_arguments(recorded, run):
             bad.append(f"{run.result} was made by {recorded!r}, not with {shlex.join(run.script_args)!r}")
     return bad
 
@@ -330,6 +339,7 @@ def latest_checkpoint(folder: Path) -> Path | None:
 
 PROGRESS = re.compile(r"global_step=(\d+) SPS=(\d+)")
 ITERATION = re.compile(r"iteration (\d+)/(\d+) global_step=(\d+)")
+TOTAL = re.compile(r"^logging to .* \(([\d,]+) joint steps\)", re.M)
 
 
 @dataclass
@@ -366,21 +376,28 @@ def total_timesteps(command: list[str]) -> int | None:
 
 
 def read_progress(run: Run) -> Progress | None:
-    """The run's latest ``global_step=... SPS=...`` line in its stdout.log, with the total when known."""
+    """The run's latest ``global_step=... SPS=...`` line in its stdout.log, with the total when known.
+
+    The total is the command's ``--total-timesteps``, else the script's ``logging to ... (N joint steps)`` line, else
+    extrapolated from its ``iteration i/N`` lines.
+    """
     log = run.folder / "stdout.log"
     try:
         with open(log, "rb") as f:
-            f.seek(max(0, log.stat().st_size - 8192))
-            tail = f.read().decode(errors="replace")
+            f.seek(max(0, log.stat().st_size - 2_000_000))
+            text = f.read().decode(errors="replace")
     except OSError:
         return None
-    matches = PROGRESS.findall(tail)
+    matches = PROGRESS.findall(text[-8192:]) or PROGRESS.findall(text)
     if not matches:
         return None
     step, sps = (int(x) for x in matches[-1])
     total = total_timesteps(run.command)
-    iterations = ITERATION.findall(tail)
-    if iterations and total is None:
+    announced = TOTAL.findall(text)
+    iterations = ITERATION.findall(text[-8192:])
+    if total is None and announced:
+        total = int(announced[-1].replace(",", ""))
+    elif total is None and iterations:
         i, n, at = (int(x) for x in iterations[-1])
         total = at * n // i if i else None
     return Progress(step, total, sps)
@@ -637,6 +654,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(
             "results exist for other arguments (delete them or choose another --results):\n  " + "\n  ".join(mismatched)
         )
+    for run in runs:  # runs finished by an earlier benchmark that did not write results
+        if run.result is not None and not run.result.exists() and (run.folder / "scalars.csv").exists():
+            results.export_run(run.folder, run.result)
+            print(f"{run.name}: finished earlier, exported to {run.result}")
     # seed-major order: an interrupted benchmark has every algorithm on its first seeds rather than some on all
     todo = sorted((run for run in runs if not is_done(run)), key=lambda run: run.seed)
     resumable = sum(latest_checkpoint(run.folder) is not None for run in todo)

@@ -230,14 +230,22 @@ def jsonable(value):
     return json.loads(json.dumps(value, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
 
 
+def recorded_command(run_folder: Path) -> list[str] | None:
+    """The command a benchmark ran in `run_folder` (``run.json``, or the first line of an older ``stdout.log``)."""
+    run_folder = Path(run_folder)
+    if (run_folder / "run.json").exists():
+        return json.loads((run_folder / "run.json").read_text()).get("command")
+    if (run_folder / "stdout.log").exists():
+        with open(run_folder / "stdout.log") as f:
+            return shlex.split(f.readline().removeprefix("# ").strip()) or None
+    return None
+
+
 def sidecar(run_folder: Path, scalars: Scalars, rows: int) -> dict:
     """What to record beside a run's CSV: command, commit, wall time, steps and arguments."""
     run_folder = Path(run_folder)
     record = json.loads((run_folder / "run.json").read_text()) if (run_folder / "run.json").exists() else {}
-    command = record.get("command")
-    if command is None and (run_folder / "stdout.log").exists():  # earlier benchmarks wrote it as the log's first line
-        with open(run_folder / "stdout.log") as f:
-            command = shlex.split(f.readline())
+    command = recorded_command(run_folder)
     commit, dirty = record.get("git_commit"), record.get("git_dirty")
     commit_source = "at launch"
     if commit is None and command and len(command) > 1:

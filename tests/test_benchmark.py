@@ -98,6 +98,11 @@ def test_finished_runs_are_skipped_also_from_the_results_csv_alone(tmp_path):
     assert (tmp_path / "res" / "default" / "DPO" / "seed_1.csv.gz").exists()
     again = run_bench(tmp_path, *command)
     assert "1 runs, 1 already done, 0 to go" in again.stdout
+    # a run finished without --results (or by an older benchmark) gets its results CSV when they are asked for
+    (tmp_path / "res" / "default" / "DPO" / "seed_1.csv.gz").unlink()
+    exported = run_bench(tmp_path, *command)
+    assert "default/DPO/seed_1: finished earlier, exported to" in exported.stdout, exported.stdout + exported.stderr
+    assert (tmp_path / "res" / "default" / "DPO" / "seed_1.csv.gz").exists()
     # a new machine: the run folders are gone, the committed results remain
     fresh = run_bench(tmp_path, *bench_args("elsewhere", f"{TINY} --total-timesteps 64", "--save-interval", "5"))
     assert fresh.returncode == 0 and "1 runs, 1 already done, 0 to go" in fresh.stdout, fresh.stdout + fresh.stderr
@@ -106,6 +111,7 @@ def test_finished_runs_are_skipped_also_from_the_results_csv_alone(tmp_path):
     other = run_bench(tmp_path, *bench_args("out", f"{TINY} --total-timesteps 128"))
     assert other.returncode == 2 and "results exist for other arguments" in other.stderr
     assert "seed_1.csv.gz was made by 'python algos/dpo_stochastic_game.py" in other.stderr
+    assert "seed_1 ran '" in other.stderr  # the run folder's own record disagrees too
 
 
 def dead_pid() -> int:
@@ -160,6 +166,8 @@ def test_progress_comes_from_the_scripts_lines(tmp_path):
     with_total.folder.mkdir(parents=True, exist_ok=True)
     (with_total.folder / "stdout.log").write_text("global_step=30000 SPS=100 epsilon=0.5\n")  # IQL's line
     assert benchmark.read_progress(with_total).describe() == "step 30,000/90,000 (33%), 100 steps/s, ~10 min left"
+    (run.folder / "stdout.log").write_text("logging to runs/x (1,000,000 joint steps)\nglobal_step=1000 SPS=100 q=1\n")
+    assert benchmark.read_progress(run).total == 1_000_000  # the total the script announces
 
 
 @pytest.mark.parametrize(

@@ -122,6 +122,8 @@ def test_real_benchmark_then_plot(tmp_path):
         "fig/score",
         "--marl-eval",
         "fig/marl_eval.json",
+        "--reps",
+        "1000",
         cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr
@@ -313,7 +315,9 @@ def test_reference_lines_one_for_all_panels_or_one_per_task(tmp_path):
     changed_columns = np.flatnonzero(np.abs(plain - spread_only).sum(0) > 0)
     width = plain.shape[1]
     assert changed_columns.size and changed_columns.min() > width // 2  # only the second panel ('spread') changed
-    result = run_tool("cleandpo.plot", "res", "--hline", "line=1", "spread=2", "--out", "fig", cwd=tmp_path)
+    result = run_tool(
+        "cleandpo.plot", "res", "--hline", "line=1", "spread=2", "--out", "fig", "--reps", "500", cwd=tmp_path
+    )
     assert result.returncode == 0 and (tmp_path / "fig.png").exists(), result.stderr
     result = run_tool("cleandpo.plot", "res", "--hline", "circle=1", cwd=tmp_path)
     assert result.returncode != 0 and "'circle' is not a task here" in result.stderr
