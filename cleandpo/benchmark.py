@@ -527,6 +527,7 @@ def run_pool(runs: list[Run], todo: list[Run], workers: int, interval: float) ->
     def terminate(signum, frame) -> None:  # a killed benchmark stops its scripts (their checkpoints stay)
         for process in list(CHILDREN):
             process.terminate()
+        print(f"stopped by signal {signum}; the same command resumes the runs from their checkpoints", flush=True)
         raise SystemExit(128 + signum)
 
     previous = (
