@@ -367,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compare", nargs=2, metavar=("X", "Y"), help="add P(X's final score > Y's), with its CI")
     parser.add_argument("--reps", type=int, default=10_000, help="bootstrap resamples for the table's intervals")
     parser.add_argument("--marl-eval", type=Path, help="also write marl-eval JSON here")
+    parser.add_argument("--no-figure", action="store_true", help="only the table (e.g. a normalised second table)")
     args = parser.parse_args(argv)
     if not 0 < args.final_fraction <= 1:
         parser.error(f"--final-fraction must be in (0, 1], got {args.final_fraction}")
@@ -387,8 +388,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or args.root / args.metric.replace("/", "_")
-    for path in plot(curves, args.metric, out, hline, args.hline_label, args.title):
-        print(f"wrote {path}")
+    if not args.no_figure:
+        for path in plot(curves, args.metric, out, hline, args.hline_label, args.title):
+            print(f"wrote {path}")
     scores = final_scores(curves, args.final_fraction)
     try:
         rows = aggregate_table(scores, references, args.reps, args.aggregate)

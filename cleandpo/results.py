@@ -374,8 +374,12 @@ def fill_includes(page: Path) -> int:
     return count
 
 
-def regenerate(pages: list[Path], dry_run: bool = False) -> int:
-    """Run every page's regenerate commands, then fill its includes; returns the number of commands run."""
+def regenerate(pages: list[Path], dry_run: bool = False, strict: bool = False) -> int:
+    """Run every page's regenerate commands, then fill its includes; returns the number of commands run.
+
+    A command whose results folder holds no runs yet (a campaign stage not landed) is skipped with a message, or is an
+    error with `strict`.
+    """
     from cleandpo import plot
 
     ran = 0
@@ -383,6 +387,14 @@ def regenerate(pages: list[Path], dry_run: bool = False) -> int:
         commands = page_commands(page)
         for words in commands:
             print(f"{page}: python -m cleandpo.plot {shlex.join(words)}", flush=True)
+            root = Path(words[0]) if words and not words[0].startswith("-") else None
+            if root is not None and not plot.run_files(root):
+                if strict:
+                    raise FileNotFoundError(
+                        f"{page}: no runs under {root} for 'python -m cleandpo.plot {words[0]} ...'"
+                    )
+                print(f"{page}: skipped, no runs under {root} yet (--strict makes this an error)", flush=True)
+                continue
             if not dry_run:
                 try:
                     code = plot.main(words)
@@ -411,6 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     regen = sub.add_parser("regenerate", help="redraw the figures and tables of the results pages from results/")
     regen.add_argument("pages", nargs="*", type=Path, help="pages to regenerate (default docs/results/*.md)")
     regen.add_argument("--dry-run", action="store_true", help="print the commands without running them")
+    regen.add_argument("--strict", action="store_true", help="fail when a command's results folder has no runs")
     args = parser.parse_args(argv)
     try:
         if args.command == "export":
@@ -424,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
             missing = [str(page) for page in pages if not page.exists()]
             if missing:
                 parser.error(f"no such page: {', '.join(missing)}")
-            regenerate(pages, args.dry_run)
+            regenerate(pages, args.dry_run, args.strict)
     except (FileNotFoundError, ValueError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -120,6 +120,11 @@ def test_regenerate_redraws_a_pages_figure_and_table(tmp_path):
     assert "| 2.500 [" in text  # DPO's IQM: the middle two of 1, 2, 3, 10
     assert text.count("<!-- end include -->") == 1
 
+    page.write_text("<!-- regenerate -->\n```bash\npython -m cleandpo.plot results/smac --no-figure\n```\n")
+    not_yet = tool("regenerate", cwd=tmp_path)  # a campaign stage that has not landed is skipped, and says so
+    assert not_yet.returncode == 0 and "skipped, no runs under results/smac yet" in not_yet.stdout, not_yet.stderr
+    strict = tool("regenerate", "--strict", cwd=tmp_path)
+    assert strict.returncode == 1 and "no runs under results/smac" in strict.stderr
     page.write_text("<!-- regenerate -->\n```bash\nrm -rf /\n```\n")
     refused = tool("regenerate", str(page.relative_to(tmp_path)), cwd=tmp_path)
     assert refused.returncode == 1 and "may only hold 'python -m cleandpo.plot ...', got 'rm -rf /'" in refused.stderr
