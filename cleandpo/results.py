@@ -384,7 +384,7 @@ def regenerate(pages: list[Path], dry_run: bool = False, strict: bool = False) -
 
     ran = 0
     for page in pages:
-        commands = page_commands(page)
+        commands, skipped = page_commands(page), 0
         for words in commands:
             print(f"{page}: python -m cleandpo.plot {shlex.join(words)}", flush=True)
             root = Path(words[0]) if words and not words[0].startswith("-") else None
@@ -394,6 +394,7 @@ def regenerate(pages: list[Path], dry_run: bool = False, strict: bool = False) -
                         f"{page}: no runs under {root} for 'python -m cleandpo.plot {words[0]} ...'"
                     )
                 print(f"{page}: skipped, no runs under {root} yet (--strict makes this an error)", flush=True)
+                skipped += 1
                 continue
             if not dry_run:
                 try:
@@ -406,7 +407,8 @@ def regenerate(pages: list[Path], dry_run: bool = False, strict: bool = False) -
         if not dry_run:
             filled = fill_includes(page)
             if commands or filled:
-                print(f"{page}: {len(commands)} commands, {filled} included files refreshed")
+                run_count = len(commands) - skipped
+                print(f"{page}: {run_count} commands run, {skipped} skipped, {filled} included files refreshed")
     return ran
 
 
