@@ -481,12 +481,14 @@ def execute(run: Run, use_claims: bool = True, running: dict | None = None) -> t
         update_record(run, attempt)
         if running is not None:
             running.pop(run.name, None)
-        if code == 0:
-            export_scalars(run.folder)
-            if run.result is not None:
-                results.export_run(run.folder, run.result)
-        if use_claims:
-            claim.release()
+        try:
+            if code == 0:
+                export_scalars(run.folder)
+                if run.result is not None:
+                    results.export_run(run.folder, run.result)
+        finally:
+            if use_claims:
+                claim.release()
     return run, code, time.time() - start
 
 
@@ -500,10 +502,10 @@ class SubmititRun(_Checkpointable):
 # --- the campaign ---------------------------------------------------------------------------------------------------
 
 
-def report(runs: list[Run], active: list[Run], started: float, say=print) -> None:
+def report(runs: list[Run], active: list[Run], started: float) -> None:
     """Print runs done / total and each active run's step, steps/s, estimated time left and log."""
     done = sum(is_done(run) for run in runs)
-    say(
+    print(
         f"[{time.strftime('%H:%M:%S')}, {format_seconds(time.time() - started)} in] {done}/{len(runs)} runs done, "
         f"{len(active)} running",
         flush=True,
@@ -511,7 +513,7 @@ def report(runs: list[Run], active: list[Run], started: float, say=print) -> Non
     for run in active:
         progress = read_progress(run)
         state = progress.describe() if progress else "starting (no progress line yet)"
-        say(f"    {run.name}: {state}  [{run.folder / 'stdout.log'}]", flush=True)
+        print(f"    {run.name}: {state}  [{run.folder / 'stdout.log'}]", flush=True)
 
 
 def run_pool(runs: list[Run], todo: list[Run], workers: int, interval: float) -> int:
