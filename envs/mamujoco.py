@@ -166,6 +166,7 @@ class MaMuJoCoEnv(ParallelEnv):
             self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
             self._action_shapes.append((len(ids),))
         self._all_false = dict.fromkeys(self.possible_agents, False)
+        self._agent_set = set(self.possible_agents)
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
@@ -321,7 +322,7 @@ class MaMuJoCoEnv(ParallelEnv):
 
         Raises ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries.
         """
-        if not isinstance(actions, dict) or actions.keys() != set(self.possible_agents):
+        if not isinstance(actions, dict) or actions.keys() != self._agent_set:
             given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
             raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
         parts = [np.asarray(actions[agent]) for agent in self.possible_agents]

@@ -519,6 +519,7 @@ class SMAXEnv(SMACEnvBase):
         self._keys = self._jnp.asarray(keys)
         for name, current in arrays.items():
             current[...] = state[name]
+        self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
 
 
 # --- backend "sc2": oxwhirl/smac's StarCraft2Env, one game per copy -------------------------------------------------
