@@ -167,6 +167,7 @@ class MaMuJoCoEnv(ParallelEnv):
             self._action_shapes.append((len(ids),))
         self._all_false = dict.fromkeys(self.possible_agents, False)
         self._agent_set = set(self.possible_agents)
+        self._action_checks = list(zip(self.possible_agents, self._action_shapes, strict=True))
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
@@ -325,12 +326,16 @@ class MaMuJoCoEnv(ParallelEnv):
         if not isinstance(actions, dict) or actions.keys() != self._agent_set:
             given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
             raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
-        parts = [np.asarray(actions[agent]) for agent in self.possible_agents]
-        for agent, action, shape in zip(self.possible_agents, parts, self._action_shapes, strict=True):
-            if action.shape != shape:
-                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {shape}")
-            if action.dtype.kind != "f":
-                raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
+        parts = []
+        for agent, shape in self._action_checks:
+            part = actions[agent]
+            if type(part) is not np.ndarray:
+                part = np.asarray(part)
+            if part.shape != shape:
+                raise ValueError(f"action of {agent!r} has shape {part.shape}; expected {shape}")
+            if part.dtype.kind != "f":
+                raise ValueError(f"action of {agent!r} has dtype {part.dtype}; expected floating point")
+            parts.append(part)
         flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
         # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
         if not math.isfinite(flat.dot(flat)) and not np.isfinite(flat).all():
