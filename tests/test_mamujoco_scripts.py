@@ -1,10 +1,12 @@
 """The multi-agent MuJoCo scripts (algos/dpo_mamujoco.py, algos/ippo_mamujoco.py) end to end, and their maths:
 HalfCheetah 3x2 and Hopper 3x1 runs, tracked offline from a copy outside the repository with video and checkpoint,
-determinism (in-process copies against subprocess workers), argument checks before any work, the Gaussian KL,
-log-probability and entropy against torch.distributions, the observation normaliser, and padded per-agent networks."""
+the checkpoint evaluated by `python -m cleandpo.evaluate`, determinism, argument checks before any work, the DPO loss
+and beta rule and the PPO-clip loss against values computed by hand, the Gaussian KL, log-probability and entropy
+against torch.distributions, the observation normaliser (Gymnasium's running statistics), and padded networks."""
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -140,27 +142,42 @@ def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_
     (model,) = folder.glob("runs/*/*.cleandpo_model")
     checkpoint = torch.load(model, weights_only=False)
     assert checkpoint["global_step"] == 64 and checkpoint["args"]["agent_conf"] == "3x2"
+    assert checkpoint["script"] == f"{script}.py" and checkpoint["format"] == 1
     # HalfCheetah 3x2 at obsk 2 observes 12, 13 and 11 numbers (docs/envs/mamujoco.md); 2 actions each
     agents = load_script(script).Agents([12, 13, 11], [2, 2, 2], hidden=128)
     agents.load_state_dict(checkpoint["agents"])
-    obs_rms = checkpoint["obs_rms"]
-    assert obs_rms["mean"].shape == (3, 13) and obs_rms["count"] > 64
+    obs_rms = checkpoint["obs_rms"]  # Gymnasium's RunningMeanStd state: float64 mean and var, and the count
+    assert set(obs_rms) == {"mean", "var", "count"} and obs_rms["mean"].dtype == np.float64
+    # every observation acted on counts once: 2 copies x (1 reset + 64 / 2 steps) = 66, plus the 1e-4 prior
+    assert obs_rms["mean"].shape == (3, 13) and obs_rms["count"] == pytest.approx(66 + 1e-4)
     # the padding of the smaller observations never varies: mean 0 and only the prior's vanishing variance left
-    padding = torch.zeros(3, 13, dtype=torch.bool)
+    padding = np.zeros((3, 13), dtype=bool)
     padding[0, 12:], padding[2, 11:] = True, True
-    assert obs_rms["mean"][padding].eq(0).all() and obs_rms["var"][padding].lt(1e-5).all()
-    assert obs_rms["var"][~padding].gt(1e-5).all()
+    assert (obs_rms["mean"][padding] == 0).all() and (obs_rms["var"][padding] < 1e-5).all()
+    assert (obs_rms["var"][~padding] > 1e-5).all()
+
+    # the checkpoint evaluates from the command line, the script found by its name beside the installed package
+    result = subprocess.run(
+        [sys.executable, "-m", "cleandpo.evaluate", str(model), "--episodes", "3"],
+        cwd=folder,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "3 greedy episodes" in result.stdout, result.stdout
 
 
-def test_same_seed_gives_identical_scalars_with_or_without_workers_and_other_seeds_differ(tiny_run):
-    """Subprocess workers step the same copies with the same seeds, so the whole run must be the same."""
-    tiny_run.start("dpo_mamujoco", "Hopper", extra=("--num-workers", "2"))  # both at once: workers mostly wait
+def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tiny_run):
+    """Every draw (networks, actions, env resets, minibatch order) follows --seed: a second run is the same run."""
+    again = ("--exp-name", "again")  # another run folder, the same computation
+    tiny_run.start("dpo_mamujoco", "Hopper", extra=again)
     tiny_run.start("dpo_mamujoco", "Hopper", seed=2)
     logs = [
         {tag: values for tag, values in scalars(folder).items() if tag not in TIMING_TAGS}
         for folder in (
             tiny_run("dpo_mamujoco", "Hopper"),
-            tiny_run("dpo_mamujoco", "Hopper", extra=("--num-workers", "2")),
+            tiny_run("dpo_mamujoco", "Hopper", extra=again),
             tiny_run("dpo_mamujoco", "Hopper", seed=2),
         )
     ]
@@ -180,8 +197,9 @@ def test_same_seed_gives_identical_scalars_with_or_without_workers_and_other_see
         ("dpo_mamujoco", {"d_target": -0.001}, "--d-target must be > 0, got -0.001"),
         ("ippo_mamujoco", {"clip_coef": 0.0}, "--clip-coef must be > 0, got 0.0"),
         ("dpo_mamujoco", {"observation_mode": "state"}, "--observation-mode 'state' is not valid; valid: obsk, full"),
-        ("ippo_mamujoco", {"num_workers": 9}, "--num-workers must be in [0, num_envs = 8], got 9"),
-        ("dpo_mamujoco", {"num_workers": -1}, "--num-workers must be in [0, num_envs = 8], got -1"),
+        ("ippo_mamujoco", {"video_size": 0}, "--video-size must be >= 1, got 0"),
+        ("dpo_mamujoco", {"gae_lambda": 1.5}, "--gae-lambda must be in [0, 1], got 1.5"),
+        ("ippo_mamujoco", {"num_minibatches": 3}, "--num-minibatches 3 must divide the batch num_envs * num_steps"),
         ("ippo_mamujoco", {"episode_length": 0}, "--episode-length must be >= 1, got 0"),
         ("dpo_mamujoco", {"delta": 1.0}, "--delta must be > 1, got 1.0"),
     ],
@@ -192,10 +210,18 @@ def test_check_args_names_the_bad_value(script, changes, message):
         module.check_args(module.Args(**changes))
 
 
-def test_bad_arguments_fail_before_any_work(tmp_path):
-    result = run_script("dpo_mamujoco", ["--env-id", "Hopper", "--agent-conf", "2x3", "--track"], tmp_path)
-    assert result.returncode != 0
-    assert "--agent-conf '2x3' is not a partition of Hopper; valid: 3x1" in result.stderr
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env-id", "Hopper", "--agent-conf", "2x3"], "--agent-conf '2x3' is not a partition of Hopper; valid: 3x1"),
+        (["--num-workers", "2"], "Unrecognized options: --num-workers"),  # the copies always run in this process
+    ],
+)
+def test_bad_arguments_fail_before_any_work_in_one_line(args, message, tmp_path):
+    result = run_script("dpo_mamujoco", [*args, "--track"], tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    assert message in result.stderr
     assert not (tmp_path / "runs").exists() and not (tmp_path / "wandb").exists()
 
 
@@ -224,6 +250,7 @@ def test_defaults_are_the_papers_mamujoco_settings():
 
 
 dpo = load_script("dpo_mamujoco")
+ippo = load_script("ippo_mamujoco")
 
 
 def test_gaussian_kl_logprob_and_entropy_match_torch_distributions():
@@ -257,28 +284,115 @@ def test_first_minibatch_gradient_is_finite_at_zero_kl():
     assert all(torch.isfinite(p.grad).all() for p in agents.actor_mean.parameters())
 
 
-def test_running_mean_std_equals_the_statistics_of_everything_seen():
-    rng = np.random.default_rng(0)
-    batches = [rng.normal(3.0, 2.0, size=(n, 2, 4)) for n in (1, 5, 17, 8)]
-    batches[0][:, 1, 3] = 7.0
-    rms = dpo.RunningMeanStd((2, 4), torch.device("cpu"))
-    for batch in batches:
-        rms.update(torch.as_tensor(batch, dtype=torch.float32))
-    seen = np.concatenate(batches).astype(np.float32).astype(np.float64)
-    # the 1e-4 prior count (mean 0, var 1) shifts the result by about 1e-4 / 31
-    np.testing.assert_allclose(rms.mean.numpy(), seen.mean(0), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(rms.var.numpy(), seen.var(0), rtol=1e-4, atol=1e-4)
-    assert rms.count == pytest.approx(31, abs=1e-3)
+def test_observation_statistics_are_gymnasiums_running_mean_std_over_everything_seen():
+    """The scripts feed Gymnasium's RunningMeanStd float64 copies of the padded float32 observations."""
+    from gymnasium.wrappers.utils import RunningMeanStd
 
-    x = torch.as_tensor(rng.normal(3.0, 2.0, size=(6, 2, 4)), dtype=torch.float32)
-    expected = np.clip((x.double().numpy() - rms.mean.numpy()) / np.sqrt(rms.var.numpy() + 1e-8), -10, 10)
-    np.testing.assert_allclose(rms.normalize(x).numpy(), expected, rtol=1e-5, atol=1e-5)
-    assert rms.normalize(x).dtype == torch.float32
-    far = torch.full((1, 2, 4), 1e6)
-    assert rms.normalize(far).eq(dpo.OBS_CLIP).all()
-    padding = dpo.RunningMeanStd((3,), torch.device("cpu"))
-    padding.update(torch.zeros(4, 3))  # a constant input (the padding) normalises to exactly zero
-    assert padding.normalize(torch.zeros(2, 3)).eq(0).all()
+    assert dpo.RunningMeanStd is RunningMeanStd and ippo.RunningMeanStd is RunningMeanStd
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, size=(n, 2, 4)).astype(np.float32) for n in (1, 5, 17, 8)]
+    batches[0][:, 1, 3] = 7.0
+    rms = RunningMeanStd(shape=(2, 4))
+    for batch in batches:
+        rms.update(batch.astype(np.float64))
+    seen = np.concatenate(batches).astype(np.float64)
+    # the 1e-4 prior count (mean 0, var 1) shifts the result by about 1e-4 / 31
+    np.testing.assert_allclose(rms.mean, seen.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rms.var, seen.var(0), rtol=1e-4, atol=1e-4)
+    assert rms.count == pytest.approx(31 + 1e-4)
+
+    # the scripts' former hand-written torch version (parallel Welford, float64, prior count 1e-4): the same numbers
+    mean, var, count = torch.zeros(2, 4, dtype=torch.float64), torch.ones(2, 4, dtype=torch.float64), 1e-4
+    for batch in batches:
+        x = torch.as_tensor(batch).double()
+        delta, total = x.mean(0) - mean, count + len(x)
+        m2 = var * count + x.var(0, unbiased=False) * len(x) + delta**2 * count * len(x) / total
+        mean, var, count = mean + delta * len(x) / total, m2 / total, total
+    np.testing.assert_allclose(rms.mean, mean.numpy(), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(rms.var, var.numpy(), rtol=1e-13, atol=1e-15)
+
+
+def test_normalize_clips_keeps_float32_and_maps_constant_padding_to_zero():
+    rng = np.random.default_rng(1)
+    mean, var = rng.normal(size=(2, 4)), rng.uniform(0.5, 2.0, size=(2, 4))
+    x = rng.normal(3.0, 2.0, size=(6, 2, 4)).astype(np.float32)
+    expected = np.clip((x.astype(np.float64) - mean) / np.sqrt(var + 1e-8), -10, 10).astype(np.float32)
+    np.testing.assert_array_equal(dpo.normalize(x, mean, var), expected)
+    assert dpo.normalize(x, mean, var).dtype == np.float32
+    assert (dpo.normalize(np.full((1, 2, 4), 1e6, np.float32), mean, var) == dpo.OBS_CLIP).all()
+    assert (dpo.normalize(np.full((1, 2, 4), -1e6, np.float32), mean, var) == -dpo.OBS_CLIP).all()
+    padding = dpo.RunningMeanStd(shape=(3,))
+    padding.update(np.zeros((4, 3)))  # a constant input (the padding) normalises to exactly zero
+    assert (dpo.normalize(np.zeros((2, 3), np.float32), padding.mean, padding.var) == 0).all()
+
+
+def test_padded_obs_zero_pads_each_agent_to_the_largest():
+    per_agent = {"a": np.arange(6.0).reshape(2, 3), "b": np.ones((2, 1))}
+    padded = dpo.padded_obs(per_agent, ["a", "b"], 4)
+    assert padded.dtype == np.float32 and padded.shape == (2, 2, 4)
+    np.testing.assert_array_equal(padded[:, 0], [[0, 1, 2, 0], [3, 4, 5, 0]])
+    np.testing.assert_array_equal(padded[:, 1], [[1, 0, 0, 0], [1, 0, 0, 0]])
+
+
+def test_dpo_loss_matches_hand_computation_for_three_agents():
+    ratio = torch.tensor([[1.0, 2.0, 0.5], [3.0, 1.0, 1.5]])  # (batch 2, agents 3)
+    advantages = torch.tensor([[0.6, -1.0, 2.0], [0.0, 1.0, -2.0]])
+    kl = torch.tensor([[0.09, 0.0, 0.5], [0.0, 0.0, 0.3]])
+    beta1, beta2 = torch.tensor([1.0, 0.5, 0.0]), torch.tensor([2.0, 0.0, 10.0])
+    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    # N = 3. agent 0: surrogate (0.6 + 0) / 2 / 3 = 0.1; D = 0.045 -> -0.1 + sqrt(0.045) + 2 * 0.045
+    # agent 1: surrogate (-2 + 1) / 2 / 3 = -1/6; D = 0 -> 1/6 + 0.5 * sqrt(1e-12) (the offset that keeps d/dD finite)
+    # agent 2: surrogate (1 - 3) / 2 / 3 = -1/3; D = 0.4 -> 1/3 + 0 + 10 * 0.4
+    expected = torch.tensor([-0.1 + math.sqrt(0.045) + 0.09, 1 / 6 + 0.5e-6, 1 / 3 + 4.0])
+    torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean_kl, torch.tensor([0.045, 0.0, 0.4]))
+
+
+def test_dpo_loss_clamps_a_rounding_negative_kl_before_the_root():
+    loss, mean_kl = dpo.dpo_policy_loss(
+        torch.ones(2, 1), torch.zeros(2, 1), torch.tensor([[-1e-9], [-3e-9]]), torch.ones(1), torch.ones(1)
+    )
+    assert mean_kl.item() == 0.0 and torch.isfinite(loss).all()
+    torch.testing.assert_close(loss, torch.tensor([1e-6]))  # sqrt(0 + 1e-12)
+
+
+def test_beta_rule_at_and_around_the_band_edges_of_the_mamujoco_target():
+    # the MaMuJoCo default d_target 0.001, delta 1.5: the band is [0.001 / 1.5, 0.0015]; its edges change nothing
+    beta1 = torch.tensor([0.01, 0.01, 0.01, 0.01, 0.01, 3e-6, 8e5])
+    beta2 = torch.tensor([0.04, 0.04, 0.04, 0.04, 0.04, 3e-6, 8e5])
+    kl = torch.tensor([0.00151, 0.0015, 0.001, 0.001 / 1.5, 0.00066, 0.0, 1.0])
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, d_target=0.001, delta=1.5, omega=2.0)
+    torch.testing.assert_close(new1, torch.tensor([0.02, 0.01, 0.01, 0.01, 0.005, dpo.BETA_MIN, dpo.BETA_MAX]))
+    torch.testing.assert_close(new2, torch.tensor([0.08, 0.04, 0.04, 0.04, 0.02, dpo.BETA_MIN, dpo.BETA_MAX]))
+    assert (dpo.BETA_MIN, dpo.BETA_MAX, dpo.KL_EPS) == (1e-6, 1e6, 1e-12)
+    new1, new2 = dpo.adapt_betas(
+        torch.tensor([0.1, 0.1]), torch.tensor([1.0, 1.0]), torch.tensor([1.0, 0.0]), d_target=0.1, delta=2.0, omega=5.0
+    )
+    torch.testing.assert_close(new1, torch.tensor([0.5, 0.02]))
+    torch.testing.assert_close(new2, torch.tensor([5.0, 0.2]))
+
+
+def test_ippo_clip_loss_matches_hand_computation():
+    ratio = torch.tensor([[1.3, 0.7, 1.0], [0.7, 1.3, 1.1]])
+    advantages = torch.tensor([[1.0, 1.0, -1.0], [-2.0, -2.0, 4.0]])
+    loss = ippo.ppo_policy_loss(ratio, advantages, clip_coef=0.1)
+    # agent 0: max(-1.3, -1.1) = -1.1 ; max(1.4, 1.8) = 1.8 -> mean 0.35
+    # agent 1: max(-0.7, -0.9) = -0.7 ; max(2.6, 2.2) = 2.6 -> mean 0.95
+    # agent 2: max(1.0, 1.0) = 1.0 ; max(-4.4, -4.4) = -4.4 -> mean -1.7
+    torch.testing.assert_close(loss, torch.tensor([0.35, 0.95, -1.7]))
+
+
+def test_gaussian_kl_matches_hand_computation_and_ignores_masked_dimensions():
+    # KL(N(0, 1) || N(1, 2^2)) = log 2 + (1 + 1) / (2 * 4) - 1/2; the second dimension is not the agent's
+    old_mean, old_logstd = torch.tensor([[0.0, 5.0]]), torch.tensor([[0.0, 3.0]])
+    mean, logstd = torch.tensor([[1.0, -5.0]]), torch.tensor([[math.log(2.0), 0.0]])
+    kl = dpo.gaussian_kl(old_mean, old_logstd, mean, logstd, torch.tensor([[1.0, 0.0]]))
+    torch.testing.assert_close(kl, torch.tensor([math.log(2.0) + 0.25 - 0.5]))
+    # log N(1 | 0, 1) = -1/2 - log sqrt(2 pi); entropy of N(., 1) = 1/2 + log sqrt(2 pi)
+    logprob = dpo.gaussian_logprob(torch.tensor([[1.0, 9.0]]), old_mean, old_logstd, torch.tensor([[1.0, 0.0]]))
+    torch.testing.assert_close(logprob, torch.tensor([-0.5 - 0.5 * math.log(2 * math.pi)]))
+    entropy = dpo.gaussian_entropy(old_logstd, torch.tensor([[1.0, 0.0]]))
+    torch.testing.assert_close(entropy, torch.tensor([0.5 + 0.5 * math.log(2 * math.pi)]))
 
 
 def test_padded_agents_compute_exactly_their_own_sized_networks():
