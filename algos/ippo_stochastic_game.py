@@ -1,43 +1,29 @@
 # IPPO (PPO-clip per agent) on the random cooperative stochastic game; docs: docs/results/stochastic_game.md
 import os
-import random
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 from cleandpo.envs import stochastic_game
+from cleandpo.run import (
+    ExperimentArgs,
+    Run,
+    check_batches,
+    check_finite,
+    clip_grad_norm_per_agent,
+    game_optimum,
+    require,
+)
 from cleandpo.vector import VectorEnv
 
 
 @dataclass
-class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (networks, action sampling and environment transitions)"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda will be used when available"""
-    torch_threads: int = 1
-    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
-    wandb_project_name: str = "cleandpo"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
-    save_model: bool = False
-    """save a checkpoint (networks, optimizers, RNG and env states) to `runs/{run_name}` periodically and at the end"""
-    save_interval: int = 50
-    """iterations between checkpoints when `--save-model` is on"""
-    resume: str | None = None
-    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
+class Args(ExperimentArgs):
+    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+
     log_interval: int = 10
     """print a progress line every this many iterations"""
 
@@ -96,39 +82,18 @@ class Args:
 
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
-    positive = ("learning_rate", "clip_coef", "max_grad_norm")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in (
-        "save_interval",
-        "torch_threads",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "hidden_size",
-        "log_interval",
-    ):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm")
+    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
     if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
         raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
-    if args.ent_coef < 0:
-        raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
+    require(args, ">= 0", "ent_coef")
+    require(args, ">= 1", "num_states", "num_agents")
+    require(args, ">= 2", "num_actions")
     if args.game_path is not None and not os.path.isfile(args.game_path):
         raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise ValueError(
-            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
-        )
-    if args.total_timesteps < batch_size:
-        raise ValueError(
-            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
-        )
+    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -184,15 +149,6 @@ class Agents(nn.Module):
         return torch.log_softmax(self.actor(obs), dim=-1)
 
 
-def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
-    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
-    return norms
-
-
 def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
@@ -212,118 +168,22 @@ def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch
         return agents.get_logprobs(one_hot).exp().permute(1, 0, 2).double().cpu().numpy()
 
 
-def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
-    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
-        bad = ~torch.isfinite(torch.as_tensor(array))
-        if bad.any():
-            index = tuple(torch.nonzero(bad)[0].tolist())
-            what = name if key is None else f"{name} of {key}"
-            raise FloatingPointError(
-                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
-                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
-            )
-
-
-def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
-    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`."""
-    args = Args(**checkpoint["args"])
-    game = envs.env.game
-    agents = Agents(len(envs.agents), game.num_states, game.num_actions, args.hidden_size).to(device)
-    agents.load_state_dict(checkpoint["agents"])
-
-    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
-        with torch.no_grad():
-            logprobs = agents.get_logprobs(x)
-        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
-        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
-
-    return act
-
-
-def save_checkpoint(path: str, checkpoint: dict) -> None:
-    """Write then rename, so a kill never leaves a torn checkpoint."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(checkpoint, f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
-
-
-def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
-    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
-    try:
-        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
-    except Exception as error:
-        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
-    script = os.path.basename(__file__)
-    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
-        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
-    for key in ("agents",):  # a diverged run's weights or betas would only train on garbage
-        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
-        for tensor_name, tensor in saved_tensors:
-            if not torch.isfinite(tensor).all():
-                where = f"{key}.{tensor_name}" if tensor_name else key
-                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
-    saved = Args(**checkpoint["args"])
-    defaults = Args()
-    for name, value in vars(args).items():
-        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
-            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
-    saved.resume = path
-    if args.total_timesteps != defaults.total_timesteps:
-        saved.total_timesteps = args.total_timesteps
-    return checkpoint, saved
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint, args = load_checkpoint(args.resume, args)
-    check_args(args)
+    run = Run(Args, check_args, __file__, files=("game_path",))  # command line, --resume, checks, seeding
+    args = run.args
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
-    run_name = (
-        checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
-            resume="allow" if checkpoint else None,
-        )
-    # a resumed run drops whatever a killed run logged after its last checkpoint
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-        )
-
-    # TRY NOT TO MODIFY: seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = run.device
 
     # env setup
-    envs = make_env(args)
+    print(f"game: {'loading ' + args.game_path if args.game_path else 'generating its tables'}...", flush=True)
+    envs = run.make_env(make_env)
+    writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     game = envs.env.game
     agent_ids = envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
-    optimal_return, random_return = game.optimal_return()[0], game.random_return()
+    optimal_return, random_return = game_optimum(game), game.random_return()
     print(
         f"game: {game.num_states} states, {num_agents} agents, {num_actions} actions; "
         f"optimal return {optimal_return:.2f}, random return {random_return:.2f}"
@@ -352,23 +212,18 @@ if __name__ == "__main__":
     next_obs = to_tensor(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
-    if checkpoint:  # continue exactly where the saved run stood
-        agents.load_state_dict(checkpoint["agents"])
-        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
-        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
-        envs.set_state(checkpoint["envs"])
-        next_obs, next_done = checkpoint["next_obs"].to(device), checkpoint["next_done"].to(device)
-        previous_true_return, non_decreasing = checkpoint["previous_true_return"], checkpoint["non_decreasing"]
-        global_step, start_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        print(
-            f"resumed {run_name} from {args.resume} at iteration {checkpoint['iteration']}, global_step {global_step}"
-        )
+    if run.saved:  # continue exactly where the saved run stood
+        saved = run.saved
+        agents.load_state_dict(saved["agents"])
+        actor_optimizer.load_state_dict(saved["actor_optimizer"])
+        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        envs.set_state(saved["envs"])
+        next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
+        previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
+        global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
+        run.restore_rng()
     true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
     start_step = global_step  # SPS counts this process's steps only
-    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
@@ -453,14 +308,14 @@ if __name__ == "__main__":
                     # calculate approx_kl http://joschu.net/blog/kl-approx.html
                     approx_kl = ((ratio - 1) - logratio).mean()
                     clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
-                    mb_kl = categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
 
                 mb_advantages = b_advantages[mb_inds]
                 if args.norm_adv:
                     mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
 
-                # Policy loss: PPO-clip, per agent
-                pg_loss = ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
+                # Policy loss, per agent
+                kl = categorical_kl(mb_old_logprobs, new_logprobs)
+                pg_loss, mb_kl = ppo_policy_loss(ratio, mb_advantages, args.clip_coef), kl.detach().mean(0)
 
                 # Value loss, per agent
                 v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
@@ -473,18 +328,10 @@ if __name__ == "__main__":
                 actor_optimizer.zero_grad()
                 critic_optimizer.zero_grad()
                 loss.backward()
-                check_finite(
-                    "actor gradient norm",
-                    clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
-                check_finite(
-                    "critic gradient norm",
-                    clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
+                actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
+                check_finite("actor gradient norm", actor_norms, iteration, global_step)
+                critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
+                check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 actor_optimizer.step()
                 critic_optimizer.step()
 
@@ -518,42 +365,25 @@ if __name__ == "__main__":
                 flush=True,
             )
 
-        if args.save_model and (iteration % args.save_interval == 0 or iteration == args.num_iterations):
-            save_checkpoint(
-                model_path,
-                {
-                    "script": os.path.basename(__file__),
-                    "script_path": os.path.abspath(__file__),
-                    "args": vars(args),
-                    "run_name": run_name,
-                    "wandb_id": wandb.run.id if args.track else None,
-                    "iteration": iteration,
-                    "global_step": global_step,
-                    "agents": agents.state_dict(),
-                    "actor_optimizer": actor_optimizer.state_dict(),
-                    "critic_optimizer": critic_optimizer.state_dict(),
-                    "envs": envs.get_state(),
-                    "next_obs": next_obs,
-                    "next_done": next_done,
-                    "previous_true_return": previous_true_return,
-                    "non_decreasing": non_decreasing,
-                    "rng": {
-                        "python": random.getstate(),
-                        "numpy": np.random.get_state(),
-                        "torch": torch.get_rng_state(),
-                    },
-                },
+        if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
+            run.save(
+                agents=agents.state_dict(),
+                actor_optimizer=actor_optimizer.state_dict(),
+                critic_optimizer=critic_optimizer.state_dict(),
+                envs=envs.get_state(),
+                next_obs=next_obs,
+                next_done=next_done,
+                previous_true_return=previous_true_return,
+                non_decreasing=non_decreasing,
             )
 
     final_policy = policy_table(agents, game.num_states, num_agents, device)
     greedy_policy = np.eye(num_actions)[final_policy.argmax(-1)]
     monotonic = non_decreasing / max(args.num_iterations - 1, 1)
-    if args.save_model:
-        print(f"model saved to {model_path}")
     print(
         f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), "
         f"optimal {optimal_return:.2f}, random {random_return:.2f}; "
         f"true return did not decrease in {monotonic:.0%} of iterations"
     )
     envs.close()
-    writer.close()
+    run.close()

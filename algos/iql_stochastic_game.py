@@ -1,44 +1,23 @@
 # Independent Q-learning (a DQN per agent) on the random stochastic game; docs: docs/results/stochastic_game.md
 import os
-import random
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 from cleandpo.envs import stochastic_game
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
 from cleandpo.vector import VectorEnv
 
 
 @dataclass
-class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (networks, exploration and environment transitions)"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda will be used when available"""
-    torch_threads: int = 1
-    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
-    wandb_project_name: str = "cleandpo"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
-    save_model: bool = False
-    """save a checkpoint (networks, optimizer, replay memory, RNG and env states) to `runs/{run_name}` periodically and
-    at the end"""
+class Args(ExperimentArgs):
+    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+
     save_interval: int = 1000
     """vector steps (one step of every copy) between checkpoints when `--save-model` is on"""
-    resume: str | None = None
-    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
     eval_frequency: int = 6400
     """compute the exact return of the greedy joint policy (and print progress) every this many joint steps"""
 
@@ -91,26 +70,19 @@ class Args:
 
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
-    for name in ("learning_rate", "max_grad_norm", "exploration_fraction"):
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in (
-        "torch_threads",
-        "num_envs",
-        "buffer_size",
-        "batch_size",
-        "target_network_frequency",
-        "train_frequency",
-        "hidden_size",
-        "save_interval",
-    ):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("gamma", "tau", "start_e", "end_e"):
-        if not 0 <= getattr(args, name) <= 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    require(args, "> 0", "learning_rate", "max_grad_norm", "exploration_fraction")
+    require(args, ">= 1", "num_envs", "buffer_size", "batch_size", "target_network_frequency", "train_frequency")
+    require(args, ">= 1", "hidden_size")
+    require(args, "in [0, 1]", "gamma", "tau", "start_e", "end_e")
+    if args.buffer_size < args.num_envs:
+        raise ValueError(
+            f"--buffer-size {args.buffer_size} is smaller than one step of all copies (--num-envs {args.num_envs}): "
+            "a step would overwrite its own transitions"
+        )
     if args.eval_frequency < args.num_envs:
         raise ValueError(f"--eval-frequency {args.eval_frequency} must be >= --num-envs {args.num_envs}")
+    require(args, ">= 1", "num_states", "num_agents")
+    require(args, ">= 2", "num_actions")
     if args.game_path is not None and not os.path.isfile(args.game_path):
         raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
@@ -165,18 +137,10 @@ class QNetworks(nn.Module):
         return self.network(x)
 
 
-def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
-    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
-    return norms
-
-
-def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+    """From start_e at t = 0 to end_e at t = duration, then end_e; either end may be the larger."""
     slope = (end_e - start_e) / duration
-    return max(slope * t + start_e, end_e)
+    return min(max(slope * t + start_e, min(start_e, end_e)), max(start_e, end_e))
 
 
 def greedy_policy_table(q_network: QNetworks, num_states: int, num_agents: int, device: torch.device) -> np.ndarray:
@@ -206,100 +170,19 @@ def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
     return act
 
 
-def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
-    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
-        bad = ~torch.isfinite(torch.as_tensor(array))
-        if bad.any():
-            index = tuple(torch.nonzero(bad)[0].tolist())
-            what = name if key is None else f"{name} of {key}"
-            raise FloatingPointError(
-                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
-                f"{int(bad.sum())} of {bad.numel()} entries) at global_step {global_step}"
-            )
-
-
-def save_checkpoint(path: str, checkpoint: dict) -> None:
-    """Write then rename, so a kill never leaves a torn checkpoint."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(checkpoint, f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
-
-
-def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
-    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
-    try:
-        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
-    except Exception as error:
-        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
-    script = os.path.basename(__file__)
-    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
-        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
-    if "replay" not in checkpoint:
-        raise ValueError(f"--resume {path!r} holds no replay memory (a final model of an older version): start afresh")
-    for key in ("q_network", "target_network"):  # a diverged run's weights would only train on garbage
-        for tensor_name, tensor in checkpoint[key].items():
-            if not torch.isfinite(tensor).all():
-                raise ValueError(
-                    f"--resume {path!r} holds non-finite values in {key}.{tensor_name}: the saved run had diverged"
-                )
-    saved = Args(**checkpoint["args"])
-    defaults = Args()
-    for name, value in vars(args).items():
-        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
-            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
-    saved.resume = path
-    if args.total_timesteps != defaults.total_timesteps:
-        saved.total_timesteps = args.total_timesteps
-    return checkpoint, saved
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint, args = load_checkpoint(args.resume, args)
-    check_args(args)
-    run_name = (
-        checkpoint["run_name"] if checkpoint else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
-            resume="allow" if checkpoint else None,
-        )
-    # a resumed run drops whatever a killed run logged after its last checkpoint
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-        )
-
-    # TRY NOT TO MODIFY: seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    run = Run(Args, check_args, __file__, files=("game_path",))  # command line, --resume, checks, seeding
+    args = run.args
+    device = run.device
 
     # env setup
-    envs = make_env(args)
+    print(f"game: {'loading ' + args.game_path if args.game_path else 'generating its tables'}...", flush=True)
+    envs = run.make_env(make_env)
+    writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     game = envs.env.game
     agent_ids = envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
-    optimal_return, random_return = game.optimal_return()[0], game.random_return()
+    optimal_return, random_return = game_optimum(game), game.random_return()
     print(
         f"game: {game.num_states} states, {num_agents} agents, {num_actions} actions; "
         f"optimal return {optimal_return:.2f}, random return {random_return:.2f}"
@@ -330,28 +213,25 @@ if __name__ == "__main__":
     episode_returns, gradient_steps, start_vector_step = [], 0, 0
     previous_true_return, non_decreasing, evaluations = None, 0, 0
     td_loss = old_val = torch.zeros(())
-    if checkpoint:  # continue exactly where the saved run stood
-        q_network.load_state_dict(checkpoint["q_network"])
-        target_network.load_state_dict(checkpoint["target_network"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        replay = checkpoint["replay"]
+    if run.saved:  # continue exactly where the saved run stood
+        saved = run.saved
+        q_network.load_state_dict(saved["q_network"])
+        target_network.load_state_dict(saved["target_network"])
+        optimizer.load_state_dict(saved["optimizer"])
+        replay = saved["replay"]
         filled = len(replay["actions"])
         # observations are one-hot states (the env's contract), so the memory is saved as state indices
         rb_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["obs_states"]]
         rb_next_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["next_obs_states"]]
         rb_actions[:filled], rb_rewards[:filled] = replay["actions"], replay["rewards"]
         rb_terminated[:filled], rb_pos, rb_full = replay["terminated"], replay["pos"], replay["full"]
-        envs.set_state(checkpoint["envs"])
-        obs = checkpoint["obs"]
-        start_vector_step, gradient_steps = checkpoint["vector_step"] + 1, checkpoint["gradient_steps"]
-        episode_returns = list(checkpoint["episode_returns"])
-        previous_true_return, non_decreasing, evaluations = checkpoint["monotonic"]
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        print(f"resumed {run_name} from {args.resume} at global_step {checkpoint['global_step']}")
+        envs.set_state(saved["envs"])
+        obs = saved["obs"]
+        start_vector_step, gradient_steps = saved["vector_step"] + 1, saved["gradient_steps"]
+        episode_returns = list(saved["episode_returns"])
+        previous_true_return, non_decreasing, evaluations = saved["monotonic"]
+        run.restore_rng()
     start_step = start_vector_step * args.num_envs  # SPS counts this process's steps only
-    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
     for vector_step in range(start_vector_step, num_vector_steps):
         global_step = (vector_step + 1) * args.num_envs
         # ALGO LOGIC: put action logic here
@@ -368,8 +248,8 @@ if __name__ == "__main__":
         next_obs_np, rewards, terminations, truncations, infos = envs.step(
             {a: actions[:, i] for i, a in enumerate(agent_ids)}
         )
-        check_finite("observation", next_obs_np, global_step)
-        check_finite("reward", rewards, global_step)
+        check_finite("observation", next_obs_np, None, global_step)
+        check_finite("reward", rewards, None, global_step)
         episode_returns += infos["episode_return"][infos["done"]].tolist()
 
         # TRY NOT TO MODIFY: save data to replay buffer; the final observation, not the reset one, where a copy ended
@@ -394,12 +274,12 @@ if __name__ == "__main__":
                 td_target = b_rewards.to(device) + args.gamma * target_max * (1 - b_terminated.to(device))
             old_val = q_network(b_obs).gather(-1, b_actions.unsqueeze(-1)).squeeze(-1)
             td_loss = ((td_target - old_val) ** 2).mean(0)  # per agent
-            check_finite("TD loss", td_loss, global_step)
+            check_finite("TD loss", td_loss, None, global_step)
 
             # optimize the model; agents' losses are summed but their parameters are disjoint
             optimizer.zero_grad()
             td_loss.sum().backward()
-            check_finite("gradient norm", clip_grad_norm_per_agent(q_params, args.max_grad_norm), global_step)
+            check_finite("gradient norm", clip_grad_norm_per_agent(q_params, args.max_grad_norm), None, global_step)
             optimizer.step()
             gradient_steps += 1
 
@@ -436,46 +316,29 @@ if __name__ == "__main__":
                 flush=True,
             )
 
-        last_step = vector_step == num_vector_steps - 1
-        if args.save_model and ((vector_step + 1) % args.save_interval == 0 or last_step):
+        due = (vector_step + 1) % args.save_interval == 0
+        if run.checkpoint_now(global_step, None, last=vector_step == num_vector_steps - 1, due=due):
             filled = args.buffer_size if rb_full else rb_pos
-            save_checkpoint(
-                model_path,
-                {
-                    "script": os.path.basename(__file__),
-                    "script_path": os.path.abspath(__file__),
-                    "args": vars(args),
-                    "run_name": run_name,
-                    "wandb_id": wandb.run.id if args.track else None,
-                    "vector_step": vector_step,
-                    "global_step": global_step,
-                    "gradient_steps": gradient_steps,
-                    "q_network": q_network.state_dict(),
-                    "target_network": target_network.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "replay": {
-                        "obs_states": rb_obs[:filled].argmax(-1).astype(np.int32),
-                        "next_obs_states": rb_next_obs[:filled].argmax(-1).astype(np.int32),
-                        "actions": rb_actions[:filled].copy(),
-                        "rewards": rb_rewards[:filled].copy(),
-                        "terminated": rb_terminated[:filled].copy(),
-                        "pos": rb_pos,
-                        "full": rb_full,
-                    },
-                    "envs": envs.get_state(),
-                    "obs": obs,
-                    "episode_returns": list(episode_returns),
-                    "monotonic": (previous_true_return, non_decreasing, evaluations),
-                    "rng": {
-                        "python": random.getstate(),
-                        "numpy": np.random.get_state(),
-                        "torch": torch.get_rng_state(),
-                    },
+            run.save(
+                vector_step=vector_step,
+                gradient_steps=gradient_steps,
+                q_network=q_network.state_dict(),
+                target_network=target_network.state_dict(),
+                optimizer=optimizer.state_dict(),
+                replay={
+                    "obs_states": rb_obs[:filled].argmax(-1).astype(np.int32),
+                    "next_obs_states": rb_next_obs[:filled].argmax(-1).astype(np.int32),
+                    "actions": rb_actions[:filled].copy(),
+                    "rewards": rb_rewards[:filled].copy(),
+                    "terminated": rb_terminated[:filled].copy(),
+                    "pos": rb_pos,
+                    "full": rb_full,
                 },
+                envs=envs.get_state(),
+                obs=obs,
+                episode_returns=list(episode_returns),
+                monotonic=(previous_true_return, non_decreasing, evaluations),
             )
-
-    if args.save_model:
-        print(f"model saved to {model_path}")
 
     true_return = game.policy_return(greedy_policy_table(q_network, game.num_states, num_agents, device))
     print(
@@ -483,4 +346,4 @@ if __name__ == "__main__":
         f"true return did not decrease in {non_decreasing / max(evaluations, 1):.0%} of evaluations"
     )
     envs.close()
-    writer.close()
+    run.close()

@@ -50,6 +50,7 @@ import contextlib
 import dataclasses
 import hashlib
 import io
+import json
 import os
 import random
 import re
@@ -84,7 +85,10 @@ A = TypeVar("A")
 
 @dataclass
 class ExperimentArgs:
-    """The experiment block every script's `Args` starts with (a script redeclares a field to change its default)."""
+    """The experiment block every script's `Args` starts with (a script redeclares a field to change its default).
+
+    `--resume` may also change `log_interval`, which scripts that print every N iterations declare themselves.
+    """
 
     exp_name: str = ""
     """the name of this experiment (empty: the script's file name)"""
@@ -110,8 +114,6 @@ class ExperimentArgs:
     resume: str | None = None
     """continue the run of this checkpoint with its options; only how long it runs, how often it logs or saves and
     where it is tracked may change"""
-    log_interval: int = 10
-    """print a progress line every this many iterations"""
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -127,6 +129,7 @@ CONDITIONS: dict[str, Callable[[Any], bool]] = {
     "> 0": lambda v: v > 0,
     ">= 0": lambda v: v >= 0,
     ">= 1": lambda v: v >= 1,
+    ">= 2": lambda v: v >= 2,
     "> 1": lambda v: v > 1,
     "in [0, 1]": lambda v: 0 <= v <= 1,
 }
@@ -135,7 +138,7 @@ CONDITIONS: dict[str, Callable[[Any], bool]] = {
 def require(args: Any, condition: str, *names: str) -> None:
     """Raise `ValueError("--name must be CONDITION, got VALUE")` for the first field failing `condition`.
 
-    Conditions: "> 0", ">= 0", ">= 1", "> 1", "in [0, 1]". A None value (an optional option left unset) passes.
+    Conditions: "> 0", ">= 0", ">= 1", ">= 2", "> 1", "in [0, 1]". A None value (an optional option left unset) passes.
     """
     test = CONDITIONS[condition]
     for name in names:
@@ -148,7 +151,9 @@ def check_experiment_args(args: ExperimentArgs) -> None:
     """The checks of the experiment block, so that no script repeats them."""
     if not 0 <= args.seed <= SEED_MAX:
         raise ValueError(f"--seed must be in [0, 2**32 - 1] (numpy's seed range), got {args.seed}")
-    require(args, ">= 1", "torch_threads", "save_interval", "log_interval")
+    require(args, ">= 1", "torch_threads", "save_interval")
+    if hasattr(args, "log_interval"):
+        require(args, ">= 1", "log_interval")
 
 
 def typed_options(argv: list[str], fields: Iterable[str]) -> set[str]:
@@ -206,6 +211,61 @@ def file_sha256(path: str) -> str:
         for block in iter(lambda: file.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def array_digest(*parts: np.ndarray | int | float) -> str:
+    """sha256 of arrays (dtype, shape and bytes) and numbers: a key for what was computed from them."""
+    digest = hashlib.sha256()
+    for part in parts:
+        array = np.ascontiguousarray(part)
+        digest.update(f"{array.dtype.str}{array.shape}".encode())
+        digest.update(memoryview(array).cast("B"))
+    return digest.hexdigest()
+
+
+def cache_dir() -> str:
+    """Where cleandpo keeps results that are slow to compute: $CLEANDPO_CACHE_DIR, else $XDG_CACHE_HOME/cleandpo."""
+    default = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "cleandpo")
+    return os.environ.get("CLEANDPO_CACHE_DIR") or default
+
+
+def cached_value(kind: str, key: str, compute: Callable[[], float], announce: str = "") -> float:
+    """`compute()`, kept in cache_dir()/kind/key.json so that the next run with the same key reads it back.
+
+    `announce` is printed before computing (not when the cache answers). A cache that cannot be read or written only
+    costs the computation again: it never changes the value.
+    """
+    path = os.path.join(cache_dir(), kind, f"{key}.json")
+    try:
+        with open(path) as file:
+            return float(json.load(file)["value"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    if announce:
+        print(announce, flush=True)
+    value = float(compute())
+    with contextlib.suppress(OSError):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(f"{path}.{os.getpid()}.tmp", "w") as file:
+            json.dump({"value": value}, file)
+        os.replace(f"{path}.{os.getpid()}.tmp", path)
+    return value
+
+
+def game_optimum(game: Any) -> float:
+    """A stochastic game's exact optimum `game.optimal_return()[0]`, cached per content of its tables.
+
+    The dynamic programme reads the whole transition table once per step of the horizon: tens of seconds on the
+    default game (625 MB, 100 steps), so a run says so while it computes, and the next run on the same game reads it.
+    """
+    megabytes = game.transition.nbytes / 1e6
+    return cached_value(
+        "stochastic_game_optimum",
+        array_digest(game.reward, game.transition, game.horizon),
+        lambda: game.optimal_return()[0],
+        f"game: exact optimum by dynamic programming, {game.horizon} passes over its {megabytes:,.0f} MB transition "
+        f"table (once per game: cached in {cache_dir()})...",
+    )
 
 
 def save_checkpoint(path: str, checkpoint: dict) -> None:

@@ -32,7 +32,9 @@ def run_script(
     path = ALGOS / f"{script}.py"
     if copy_out:
         path = Path(shutil.copy(path, cwd / path.name))
-    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true", **(env or {})}
+    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
+    environment.setdefault("CLEANDPO_CACHE_DIR", str(cwd / ".cleandpo_cache"))  # results cached by the game scripts
+    environment.update(env or {})
     return subprocess.run(
         [sys.executable, str(path), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=timeout
     )

@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scripts_support import load_script
+from scripts_support import load_script, run_script
+
+from cleandpo import evaluate, run
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "reliability.md"
@@ -62,8 +64,37 @@ def checkpoint_of(tmp_path: Path, content) -> None:
         path.write_bytes(content)
     else:
         torch.save(content, path)
-    module = load_script("dpo_stochastic_game")
-    module.load_checkpoint(str(path), module.Args())
+    run.load_checkpoint(str(path), "dpo_stochastic_game.py")
+
+
+def command_line(tmp: Path, script: str, *argv: str) -> None:
+    """The script run on this command line; its one-line stderr with exit status 2 becomes a ValueError."""
+    result = run_script(script, list(argv), tmp)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, (result.returncode, result.stderr[-2000:])
+    assert not (tmp / "runs").exists(), "an argument error must leave no run folder"
+    raise ValueError(lines[0])
+
+
+def resumed(script: str, typed: dict, saved_changes: dict | None = None, removed: str | None = None):
+    """`--resume` of a checkpoint holding the script's default args (changed, less one) with options `typed`."""
+    module = load_script(script)
+    saved = {**vars(module.Args()), **(saved_changes or {})}
+    saved.pop(removed, None)
+    checkpoint = {"script": f"{script}.py", "args": saved, "global_step": 40}
+    run.resume_args(checkpoint, module.Args, typed, "model.cleandpo_model", run.RESUME_MAY_CHANGE)
+
+
+def unreadable_game_file(tmp: Path) -> None:
+    (tmp / "bad.npz").write_text("not an npz archive")
+    command_line(tmp, "ippo_stochastic_game", "--game-path", str(tmp / "bad.npz"))
+
+
+def changed_game_file(tmp: Path) -> None:
+    path = tmp / "game.npz"
+    np.savez(path, reward=np.zeros((2, 2, 2)), transition=np.full((2, 2, 2, 2), 0.5))
+    args = load_script("dpo_stochastic_game").Args(game_path=str(path))
+    run.check_files({"file_sha256": {"game_path": "0" * 64}}, args, ["game_path"], "model.cleandpo_model")
 
 
 def smac_env(**kwargs):
@@ -110,6 +141,20 @@ TRIGGERS = {
     "finished": lambda tmp: finished_step(),
     "checkpoint-script": lambda tmp: checkpoint_of(tmp, {"script": "ippo_mpe.py", "args": {}}),
     "checkpoint-corrupt": lambda tmp: checkpoint_of(tmp, b"PK\x03\x04 truncated"),
+    "cli-parse": lambda tmp: command_line(tmp, "dpo_mpe", "--seed", "abc"),
+    "cli-unknown": lambda tmp: command_line(tmp, "ippo_mpe", "--num-env", "4"),
+    "cli-check": lambda tmp: command_line(tmp, "dpo_stochastic_game", "--num-envs", "0"),
+    "seed-range": lambda tmp: command_line(tmp, "dpo_mpe", "--seed", "-1"),
+    "num-actions": lambda tmp: command_line(tmp, "dpo_stochastic_game", "--num-actions", "1"),
+    "game-path-unreadable": lambda tmp: unreadable_game_file(tmp),
+    "resume-changed-option": lambda tmp: resumed("dpo_mpe", {"learning_rate": 0.01}, {"total_timesteps": 80}),
+    "resume-budget": lambda tmp: resumed("dpo_mpe", {"total_timesteps": 20}),
+    "resume-extra-option": lambda tmp: resumed("dpo_mpe", {}, {"old_option": 3}),
+    "resume-missing-option": lambda tmp: resumed("dpo_mpe", {}, removed="hidden_size"),
+    "checkpoint-format": lambda tmp: checkpoint_of(tmp, {"script": "dpo_stochastic_game.py", "format": 99}),
+    "game-file-changed": lambda tmp: changed_game_file(tmp),
+    "buffer-size": lambda tmp: script_args("iql_stochastic_game", buffer_size=8),
+    "evaluate-script": lambda tmp: evaluate.load_script({"script": "no_such_script.py"}, None),
 }
 
 

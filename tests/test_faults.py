@@ -34,6 +34,7 @@ SMAX_SLOW = {"dpo_smac", "ippo_smac"}  # 20 s of JIT compile each: only where th
 
 def inject(fault: str, at_call: int, script: str, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
+    environment.setdefault("CLEANDPO_CACHE_DIR", str(cwd / ".cleandpo_cache"))
     command = [sys.executable, str(INJECTOR), fault, str(at_call), str(ALGOS / f"{script}.py"), *args]
     return subprocess.run(command, cwd=cwd, env=environment, capture_output=True, text=True, timeout=300)
 

@@ -258,3 +258,75 @@ def test_iql_resume_rejects_another_scripts_checkpoint(tmp_path):
     torch.save({"script": "dpo_stochastic_game.py", "args": {}}, path)
     result = run_script("iql_stochastic_game", ["--resume", str(path)], tmp_path)
     assert result.returncode != 0 and "is a checkpoint of 'dpo_stochastic_game.py'" in result.stderr
+
+
+def load_iql():
+    spec = importlib.util.spec_from_file_location("iql_stochastic_game", ALGOS / "iql_stochastic_game.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_iql_epsilon_stays_between_its_ends():
+    """Bug: `max(slope * t + start_e, end_e)` logged epsilon 2.00 for `--start-e 0 --end-e 1`."""
+    schedule = load_iql().linear_schedule
+    rising = [schedule(0.0, 1.0, 100, t) for t in range(0, 301, 25)]
+    assert rising[:5] == [0.0, 0.25, 0.5, 0.75, 1.0] and set(rising[4:]) == {1.0}
+    falling = [schedule(1.0, 0.05, 100, t) for t in (0, 50, 100, 200)]
+    np.testing.assert_allclose(falling, [1.0, 0.525, 0.05, 0.05])
+    assert schedule(0.3, 0.3, 100, 70) == 0.3
+
+
+def test_iql_logs_a_rising_epsilon_within_its_ends(tmp_path):
+    args = [*TINY_GAME, *TINY_RUN["iql_stochastic_game"], "--start-e", "0", "--end-e", "1"]
+    result = run_script("iql_stochastic_game", args, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    epsilons = [value for _, value in scalars(tmp_path)["charts/epsilon"]]
+    assert epsilons == sorted(epsilons) and epsilons[-1] == 1.0 and all(0 <= e <= 1 for e in epsilons)
+
+
+def write_game(path, seed: int) -> None:
+    game = StochasticGame.generate(seed=seed, num_states=4, num_agents=2, num_actions=3)
+    np.savez(path, reward=game.reward, transition=game.transition)
+
+
+@pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
+def test_resume_and_evaluate_refuse_a_changed_game_file(script, tmp_path):
+    """Bug: a checkpoint kept only the --game-path; overwritten with another game, resume and evaluate ran on it."""
+    from cleandpo import evaluate
+
+    game_file = tmp_path / "game.npz"
+    write_game(game_file, seed=1)
+    budget = TINY_RUN[script][TINY_RUN[script].index("--total-timesteps") + 1]
+    args = [*TINY_RUN[script], "--game-path", str(game_file), "--save-model"]
+    result = run_script(script, args, tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
+    assert evaluate.evaluate(str(checkpoint), episodes=2)["episodes"] == 2  # the same file evaluates
+    write_game(game_file, seed=2)  # same shapes, another game
+    resumed = run_script(script, ["--resume", str(checkpoint), "--total-timesteps", str(2 * int(budget))], tmp_path)
+    assert resumed.returncode == 2, resumed.stderr[-3000:]
+    (line,) = resumed.stderr.strip().splitlines()
+    assert f"--game-path '{game_file}' changed since" in line and "trained on another file" in line
+    with pytest.raises(ValueError, match="changed since"):
+        evaluate.evaluate(str(checkpoint), episodes=2)
+
+
+def test_game_startup_says_what_it_computes_and_caches_the_optimum(tmp_path):
+    """Bug: the scripts printed nothing for 40 to 85 s at start (game generation, then the exact optimum)."""
+    cache = tmp_path / "cache"
+    (tmp_path / "first").mkdir(), (tmp_path / "second").mkdir()
+    args = [*TINY_GAME, *TINY_RUN["ippo_stochastic_game"], "--game-seed", "7"]
+    first = run_script("ippo_stochastic_game", args, tmp_path / "first", env={"CLEANDPO_CACHE_DIR": str(cache)})
+    assert first.returncode == 0, first.stderr[-3000:]
+    lines = first.stdout.splitlines()
+    assert lines[0] == "game: generating its tables..." and lines[1].startswith("logging to runs/")
+    assert lines[2].startswith("game: exact optimum by dynamic programming, 5 passes over its")
+    assert len(list(cache.glob("stochastic_game_optimum/*.json"))) == 1
+    second = run_script("ippo_stochastic_game", args, tmp_path / "second", env={"CLEANDPO_CACHE_DIR": str(cache)})
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "exact optimum" not in second.stdout  # read back from the cache
+    optimum = StochasticGame.generate(seed=7, num_states=5, num_agents=2, num_actions=3).optimal_return()[0]
+    for folder in ("first", "second"):
+        logged = {value for _, value in scalars(tmp_path / folder)["charts/optimal_return"]}
+        assert logged == {np.float32(optimum)}
