@@ -8,9 +8,10 @@ import pickle
 import numpy as np
 import pytest
 import torch
-from scripts_support import assert_same, run_script, scalars
+from scripts_support import assert_same, load_script, run_script, scalars
 
 from cleandpo.envs import mamujoco
+from cleandpo.run import RESUME_MAY_CHANGE, load_checkpoint, resume_args
 from cleandpo.vector import LoopedParallelEnv, VectorEnv
 
 # Hopper ends episodes by termination (it falls), HalfCheetah only by the time limit; Ant and Humanoid read body
@@ -169,10 +170,28 @@ def test_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
     assert "obs_rms" in final and len(final["envs"]["env"]["copies"]) == 2
 
 
-def test_a_checkpoint_of_the_other_script_is_rejected(tmp_path):
+def test_a_checkpoint_of_the_other_script_a_changed_option_or_a_diverged_normaliser_is_rejected(tmp_path):
     result = run_script("ippo_mamujoco", [*SCRIPT_RUN, "--total-timesteps", "16"], tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
     result = run_script("dpo_mamujoco", ["--resume", str(checkpoint)], tmp_path)
-    assert result.returncode != 0
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert f"--resume '{checkpoint}' is a checkpoint of 'ippo_mamujoco.py', not of 'dpo_mamujoco.py'" in result.stderr
+
+    # what --resume does, through cleandpo.run's functions on this real checkpoint
+    path = str(checkpoint)
+    saved = load_checkpoint(path, "ippo_mamujoco.py")
+    ippo = load_script("ippo_mamujoco")
+    resumed = resume_args(saved, ippo.Args, {"total_timesteps": 64, "hidden_size": 16}, path, RESUME_MAY_CHANGE)
+    assert (resumed.total_timesteps, resumed.env_id, resumed.agent_conf, resumed.resume) == (64, "Hopper", "3x1", path)
+    with pytest.raises(ValueError, match=r"the saved run has --hidden-size 16 \(not 32\)"):
+        resume_args(saved, ippo.Args, {"total_timesteps": 64, "hidden_size": 32}, path, RESUME_MAY_CHANGE)
+    with pytest.raises(ValueError, match="--total-timesteps 16 is not beyond the saved global_step 16"):
+        resume_args(saved, ippo.Args, {"total_timesteps": 16}, path, RESUME_MAY_CHANGE)
+
+    saved["obs_rms"]["var"][1, 0] = np.nan  # Gymnasium's float64 statistics are checked like the weights
+    torch.save(saved, checkpoint)
+    with pytest.raises(ValueError, match=r"holds non-finite values in obs_rms\.var: the saved run had diverged"):
+        load_checkpoint(path, "ippo_mamujoco.py")
+    result = run_script("ippo_mamujoco", ["--resume", path, "--total-timesteps", "64"], tmp_path)
+    assert result.returncode == 2 and "non-finite values in obs_rms.var" in result.stderr, result.stderr
