@@ -1,47 +1,26 @@
 # DPO on SMAC maps (StarCraft II via oxwhirl/smac, or JaxMARL's SMAX); docs: docs/results/smac.md
-import os
-import random
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
-import tyro
-from torch.utils.tensorboard import SummaryWriter
+from torch import Tensor
 
 from cleandpo.envs import smac
+from cleandpo.run import RESUME_MAY_CHANGE as MAY_CHANGE
+from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 
 @dataclass
-class Args:
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment"""
-    seed: int = 1
-    """seed of the experiment (networks, action sampling and environment resets)"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = True
-    """if toggled, cuda will be used when available"""
-    torch_threads: int = 1
-    """CPU threads for torch; 1 suits one run per core or a shared machine; idle cores give more (see the README)"""
-    track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
-    wandb_project_name: str = "cleandpo"
-    """the wandb's project name"""
-    wandb_entity: str | None = None
-    """the entity (team) of wandb's project"""
-    save_model: bool = False
-    """save a checkpoint (networks, optimizers, RNG and env states) to `runs/{run_name}` periodically and at the end"""
-    save_interval: int = 50
-    """iterations between checkpoints when `--save-model` is on"""
-    resume: str | None = None
-    """continue the run of this checkpoint, with its arguments (only `--total-timesteps` may extend it)"""
+class Args(ExperimentArgs):
+    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+
     log_interval: int = 10
     """print a progress line every this many iterations"""
     eval_interval: int = 10
-    """run a greedy evaluation every this many iterations (and after the last)"""
+    """run a greedy evaluation every this many iterations (and after the last); may change on `--resume`"""
     eval_episodes: int = 32
     """episodes of each greedy evaluation, one per copy of a separate env (equal to num_envs: no extra JIT compile)"""
 
@@ -103,56 +82,37 @@ class Args:
     backend_used: str = ""
     """the backend that runs, `auto` resolved (computed in runtime)"""
 
+    @property
+    def env_id(self) -> str:
+        """The run folder's prefix, `runs/{env_id}__{exp_name}__{seed}__{time}`: backend and map, e.g. smax_3s5z."""
+        return f"{self.backend_used}_{self.map_name}"
 
-BETA_MIN, BETA_MAX = 1e-6, 1e6  # keeps the adaptive betas finite; far outside the range the rule visits in practice
-KL_EPS = 1e-12  # d sqrt(D)/dD is infinite at D = 0, which is every iteration's first minibatch
+
+BETA_MIN, BETA_MAX, KL_EPS = 1e-6, 1e6, 1e-12  # betas kept finite; sqrt(D + KL_EPS): d sqrt(D)/dD is infinite at 0
 MASKED_LOGIT = -1e8  # finite: with -inf, p log p of an illegal action is 0 * -inf = NaN
 
 
-def check_args(args: Args) -> str:
-    """Fail before any work, naming the bad value and the valid range; returns the backend that will run."""
-    positive = ("learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm")
-    for name in positive:
-        if not getattr(args, name) > 0:
-            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("delta", "omega"):
-        if not getattr(args, name) > 1:
-            raise ValueError(f"--{name} must be > 1, got {getattr(args, name)}")
-    for name in (
-        "save_interval",
-        "torch_threads",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "hidden_size",
-        "log_interval",
-        "eval_interval",
-        "eval_episodes",
-    ):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
-    if args.ent_coef < 0:
-        raise ValueError(f"--ent-coef must be >= 0, got {args.ent_coef}")
-    if args.episode_limit is not None and args.episode_limit < 1:
-        raise ValueError(f"--episode-limit must be >= 1 (or None for the backend's), got {args.episode_limit}")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise ValueError(
-            f"--num-minibatches {args.num_minibatches} must divide the batch num_envs * num_steps = {batch_size}"
-        )
-    if args.total_timesteps < batch_size:
-        raise ValueError(
-            f"--total-timesteps {args.total_timesteps} is less than one iteration (num_envs * num_steps = {batch_size})"
-        )
+def check_args(args: Args) -> None:
+    """Fail before any work, naming the bad value and the valid range; resolves `--backend auto` into backend_used."""
+    require(args, "> 0", "learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm")
+    require(args, "> 1", "delta", "omega")
+    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
+    require(args, ">= 1", "eval_interval", "eval_episodes", "episode_limit")  # episode_limit None: the backend's
+    require(args, "in [0, 1]", "gamma", "gae_lambda")
+    require(args, ">= 0", "ent_coef")
+    check_batches(args)
     if args.backend not in smac.BACKENDS:
         raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
     try:
-        return smac.check_map(args.map_name, args.backend)
+        backend = smac.check_map(args.map_name, args.backend)
     except ValueError as error:
         raise ValueError(f"--map-name {args.map_name!r} with --backend {args.backend}: {error}") from None
+    if args.backend_used and args.backend_used != backend:  # a resumed run must play on the backend it trained on
+        raise ValueError(
+            f"--resume {args.resume!r}: the run used backend {args.backend_used!r}, but --backend {args.backend} "
+            f"resolves to {backend!r} here"
+        )
+    args.backend_used = backend
 
 
 def make_env(args: Args, num_envs: int | None = None) -> VectorEnv:
@@ -177,7 +137,7 @@ class AgentLinear(nn.Module):
         for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -203,29 +163,20 @@ class Agents(nn.Module):
         self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_logprobs(self, obs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+    def get_logprobs(self, obs: Tensor, action_mask: Tensor) -> Tensor:
         """Log-probabilities of all actions, (..., N, A), illegal ones ~ MASKED_LOGIT: what the analytic KL needs."""
         logits = torch.where(action_mask, self._run(self.actor, obs), MASKED_LOGIT)
         return torch.log_softmax(logits, dim=-1)
 
 
-def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
-    """`nn.utils.clip_grad_norm_` applied to each agent's slice on its own; returns the per-agent norms before."""
-    norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
-    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
-    return norms
-
-
-def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], update: torch.Tensor) -> None:
+def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], update: Tensor) -> None:
     """`optimizer.step()` for the agents where `update` (N,) is True; the others keep parameters and Adam moments.
 
     A zero gradient is not enough: Adam's momentum would still move an agent that had no alive sample.
@@ -245,68 +196,38 @@ def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], up
             optimizer.state[p][key][frozen] = value
 
 
-def masked_mean(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def masked_mean(x: Tensor, weight: Tensor) -> Tensor:
     """Per-agent mean over the samples where `weight` (batch, N) is 1, i.e. the agent was alive; 0 where none is."""
     return (x * weight).sum(0) / weight.sum(0).clamp(min=1.0)
 
 
-def masked_categorical_kl(
-    old_logprobs: torch.Tensor, new_logprobs: torch.Tensor, action_mask: torch.Tensor
-) -> torch.Tensor:
+def masked_categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor, action_mask: Tensor) -> Tensor:
     """KL(pi_old || pi_new) summed over the legal actions of each sample; illegal actions contribute exactly 0."""
     return torch.where(action_mask, old_logprobs.exp() * (old_logprobs - new_logprobs), 0.0).sum(-1)
 
 
-def masked_entropy(logprobs: torch.Tensor, action_mask: torch.Tensor) -> torch.Tensor:
+def masked_entropy(logprobs: Tensor, action_mask: Tensor) -> Tensor:
     """Entropy over the legal actions of each sample."""
     return -torch.where(action_mask, logprobs.exp() * logprobs, 0.0).sum(-1)
 
 
 def dpo_policy_loss(
-    ratio: torch.Tensor,
-    advantages: torch.Tensor,
-    kl: torch.Tensor,
-    alive: torch.Tensor,
-    beta1: torch.Tensor,
-    beta2: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    ratio: Tensor, advantages: Tensor, kl: Tensor, alive: Tensor, beta1: Tensor, beta2: Tensor
+) -> tuple[Tensor, Tensor]:
     """Per-agent DPO loss over alive samples, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL."""
-    num_agents = ratio.shape[-1]
     mean_kl = masked_mean(kl, alive).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative
-    surrogate = masked_mean(ratio * advantages, alive) / num_agents
+    surrogate = masked_mean(ratio * advantages, alive) / ratio.shape[-1]  # 1/N: N agents share the team's advantage
     return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
 
 
 def adapt_betas(
-    beta1: torch.Tensor,
-    beta2: torch.Tensor,
-    kl: torch.Tensor,
-    active: torch.Tensor,
-    d_target: float,
-    delta: float,
-    omega: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega.
-
-    Agents not `active` (no alive sample in the batch, so no measured KL) keep their betas.
-    """
-    factor = torch.ones_like(kl)
+    beta1: Tensor, beta2: Tensor, kl: Tensor, active: Tensor, d_target: float, delta: float, omega: float
+) -> tuple[Tensor, Tensor]:
+    """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega."""
+    factor = torch.ones_like(kl)  # agents not `active` (no alive sample in the batch, so no measured KL) keep theirs
     factor[active & (kl > d_target * delta)] = omega
     factor[active & (kl < d_target / delta)] = 1.0 / omega
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
-
-
-def check_finite(name: str, value: torch.Tensor | dict[str, np.ndarray], iteration: int, global_step: int) -> None:
-    """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
-    for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
-        bad = ~torch.isfinite(torch.as_tensor(array))
-        if bad.any():
-            index = tuple(torch.nonzero(bad)[0].tolist())
-            what = name if key is None else f"{name} of {key}"
-            raise FloatingPointError(
-                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
-                f"{int(bad.sum())} of {bad.numel()} entries) at iteration {iteration}, global_step {global_step}"
-            )
 
 
 def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
@@ -314,10 +235,9 @@ def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
 
     Each agent chooses among the legal actions of `infos["action_mask"]` only (greedy: the most probable one).
     """
-    args = Args(**checkpoint["args"])
     obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
     num_actions = envs.single_action_spaces[envs.agents[0]].n
-    agents = Agents(len(envs.agents), obs_size, num_actions, args.hidden_size).to(device)
+    agents = Agents(len(envs.agents), obs_size, num_actions, checkpoint["args"]["hidden_size"]).to(device)
     agents.load_state_dict(checkpoint["agents"])
 
     def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
@@ -339,93 +259,19 @@ def env_state(envs: VectorEnv) -> dict | None:
         return None
 
 
-def save_checkpoint(path: str, checkpoint: dict) -> None:
-    """Write then rename, so a kill never leaves a torn checkpoint."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(checkpoint, f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)
-
-
-def load_checkpoint(path: str, args: Args) -> tuple[dict, Args]:
-    """A checkpoint of this script and the run's own arguments; only `--total-timesteps` may differ from them."""
-    try:
-        checkpoint = torch.load(path, weights_only=False)  # it holds RNG states: load only files you trust
-    except Exception as error:
-        raise ValueError(f"--resume {path!r} is not a readable checkpoint: {error}") from None
-    script = os.path.basename(__file__)
-    if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
-        found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
-        raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
-    for key in ("agents", "beta1", "beta2"):  # a diverged run's weights or betas would only train on garbage
-        saved_tensors = checkpoint[key].items() if isinstance(checkpoint[key], dict) else [("", checkpoint[key])]
-        for tensor_name, tensor in saved_tensors:
-            if not torch.isfinite(tensor).all():
-                where = f"{key}.{tensor_name}" if tensor_name else key
-                raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
-    saved = Args(**checkpoint["args"])
-    defaults = Args()
-    for name, value in vars(args).items():
-        if name not in ("resume", "total_timesteps") and value != getattr(defaults, name) != getattr(saved, name):
-            print(f"warning: --resume keeps the run's {name}={getattr(saved, name)!r}, ignoring {value!r}")
-    saved.resume = path
-    if args.total_timesteps != defaults.total_timesteps:
-        saved.total_timesteps = args.total_timesteps
-    return checkpoint, saved
-
-
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    checkpoint = None
-    if args.resume is not None:
-        checkpoint, args = load_checkpoint(args.resume, args)
-    backend_used = check_args(args)
-    if checkpoint and backend_used != args.backend_used:
-        raise ValueError(
-            f"--resume {args.resume!r}: the run used backend {args.backend_used!r}, but --backend {args.backend} "
-            f"resolves to {backend_used!r} here"
-        )
-    args.backend_used = backend_used
+    may_change = (*MAY_CHANGE, "eval_interval")  # the greedy evaluations draw nothing the training draws
+    run = Run(Args, check_args, __file__, may_change_on_resume=may_change)
+    args = run.args
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
     args.num_iterations = args.total_timesteps // args.batch_size
-    run_name = (
-        checkpoint["run_name"]
-        if checkpoint
-        else f"{args.backend_used}_{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-            id=checkpoint["wandb_id"] if checkpoint else None,  # a resumed run continues its wandb run
-            resume="allow" if checkpoint else None,
-        )
-    # a resumed run drops whatever a killed run logged after its last checkpoint
-    writer = SummaryWriter(f"runs/{run_name}", purge_step=checkpoint["global_step"] + 1 if checkpoint else None)
-    if not checkpoint:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in vars(args).items()),
-        )
-
-    # TRY NOT TO MODIFY: seeding
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    device = run.device
 
     # env setup: a separate instance for the greedy evaluations, so that they never cut a training episode
-    envs = make_env(args, args.num_envs)
-    eval_envs = make_env(args, args.eval_episodes)
+    envs = run.make_env(make_env)
+    eval_envs = run.make_env(lambda args: make_env(args, args.eval_episodes))
+    writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     agent_ids = envs.agents
     num_agents = len(agent_ids)
     obs_size = envs.single_observation_spaces[agent_ids[0]].shape[0]
@@ -448,7 +294,7 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=dtype, device=device)
 
     def evaluate() -> tuple[float, float]:
@@ -480,27 +326,22 @@ if __name__ == "__main__":
     next_mask, next_alive = to_tensor(next_infos["action_mask"], torch.bool), to_tensor(next_infos["alive"])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
-    if checkpoint:  # continue exactly where the saved run stood
-        agents.load_state_dict(checkpoint["agents"])
-        actor_optimizer.load_state_dict(checkpoint["actor_optimizer"])
-        critic_optimizer.load_state_dict(checkpoint["critic_optimizer"])
-        beta1, beta2 = checkpoint["beta1"].to(device), checkpoint["beta2"].to(device)
-        if checkpoint["envs"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
+    if run.saved:  # continue exactly where the saved run stood
+        saved = run.saved
+        agents.load_state_dict(saved["agents"])
+        actor_optimizer.load_state_dict(saved["actor_optimizer"])
+        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
+        if saved["envs"]["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
             print("note: this backend saves no env state; the resumed run starts new episodes")
         else:
-            envs.set_state(checkpoint["envs"])
-            eval_envs.set_state(checkpoint["eval_envs"])
-            next_obs, next_mask = checkpoint["next_obs"].to(device), checkpoint["next_mask"].to(device)
-            next_alive, next_done = checkpoint["next_alive"].to(device), checkpoint["next_done"].to(device)
-        global_step, start_iteration = checkpoint["global_step"], checkpoint["iteration"] + 1
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        print(
-            f"resumed {run_name} from {args.resume} at iteration {checkpoint['iteration']}, global_step {global_step}"
-        )
+            envs.set_state(saved["envs"]["train"])
+            eval_envs.set_state(saved["envs"]["eval"])
+            next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
+            next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
+        global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
+        run.restore_rng()
     start_step = global_step  # SPS counts this process's steps only
-    model_path = f"runs/{run_name}/{args.exp_name}.cleandpo_model"
     mean_return = win_rate = eval_return = eval_win_rate = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
@@ -610,7 +451,7 @@ if __name__ == "__main__":
                     adv_std = masked_mean((mb_advantages - adv_mean) ** 2, mb_alive).sqrt()
                     mb_advantages = (mb_advantages - adv_mean) / (adv_std + 1e-8)
 
-                # Policy loss: DPO, per agent
+                # Policy loss, per agent
                 kl = masked_categorical_kl(mb_old_logprobs, new_logprobs, mb_masks)
                 pg_loss, mb_kl = dpo_policy_loss(ratio, mb_advantages, kl, mb_alive, beta1, beta2)
 
@@ -625,18 +466,10 @@ if __name__ == "__main__":
                 actor_optimizer.zero_grad()
                 critic_optimizer.zero_grad()
                 loss.backward()
-                check_finite(
-                    "actor gradient norm",
-                    clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
-                check_finite(
-                    "critic gradient norm",
-                    clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
-                    iteration,
-                    global_step,
-                )
+                actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
+                check_finite("actor gradient norm", actor_norms, iteration, global_step)
+                critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
+                check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
                 step_agents(actor_optimizer, actor_params, has_samples)
                 step_agents(critic_optimizer, critic_params, has_samples)
@@ -655,8 +488,7 @@ if __name__ == "__main__":
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, active, args.d_target, args.delta, args.omega)
         check_finite("beta1", beta1, iteration, global_step)
         check_finite("beta2", beta2, iteration, global_step)
-        if not args.sqrt_penalty:
-            beta1 = torch.zeros_like(beta1)
+        beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
         update_seconds = time.time() - update_start
 
         eval_start = time.time()
@@ -686,38 +518,19 @@ if __name__ == "__main__":
                 flush=True,
             )
 
-        if args.save_model and (iteration % args.save_interval == 0 or iteration == args.num_iterations):
-            save_checkpoint(
-                model_path,
-                {
-                    "script": os.path.basename(__file__),
-                    "script_path": os.path.abspath(__file__),
-                    "args": vars(args),
-                    "run_name": run_name,
-                    "wandb_id": wandb.run.id if args.track else None,
-                    "iteration": iteration,
-                    "global_step": global_step,
-                    "agents": agents.state_dict(),
-                    "actor_optimizer": actor_optimizer.state_dict(),
-                    "critic_optimizer": critic_optimizer.state_dict(),
-                    "beta1": beta1,
-                    "beta2": beta2,
-                    "envs": env_state(envs),
-                    "eval_envs": env_state(eval_envs),
-                    "next_obs": next_obs,
-                    "next_mask": next_mask,
-                    "next_alive": next_alive,
-                    "next_done": next_done,
-                    "rng": {
-                        "python": random.getstate(),
-                        "numpy": np.random.get_state(),
-                        "torch": torch.get_rng_state(),
-                    },
-                },
+        if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
+            run.save(
+                agents=agents.state_dict(),
+                actor_optimizer=actor_optimizer.state_dict(),
+                critic_optimizer=critic_optimizer.state_dict(),
+                beta1=beta1,
+                beta2=beta2,
+                envs={"train": env_state(envs), "eval": env_state(eval_envs)},
+                next_obs=next_obs,
+                next_mask=next_mask,
+                next_alive=next_alive,
+                next_done=next_done,
             )
-
-    if args.save_model:
-        print(f"model saved to {model_path}")
 
     print(
         f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "
@@ -725,4 +538,4 @@ if __name__ == "__main__":
     )
     envs.close()
     eval_envs.close()
-    writer.close()
+    run.close()

@@ -21,6 +21,8 @@ import pytest
 import torch
 from scripts_support import ALGOS, load_script, run_script, scalars
 
+from cleandpo.run import RESUME_MAY_CHANGE, load_checkpoint, resume_args
+
 needs_jaxmarl = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL is not installed")
 
 # 100 joint steps an iteration; the checkpoint after iteration 2 falls at step 50 of each copy: mid-episode (limit 20),
@@ -104,9 +106,9 @@ def ippo_runs(tmp_path_factory, cache) -> dict:
 def check_resume(script: str, runs: dict) -> None:
     saved = torch.load(runs["kept"], weights_only=False)
     assert (saved["iteration"], saved["global_step"], saved["script"]) == (2, 200, f"{script}.py")
-    steps = saved["envs"]["env"]["smax_state"][".state.step"]
+    steps = saved["envs"]["train"]["env"]["smax_state"][".state.step"]
     assert ((steps > 0) & (steps < 20)).all(), f"the checkpoint should fall mid-episode, at steps {steps}"
-    assert saved["eval_envs"] is not None
+    assert saved["envs"]["eval"] is not None
     result = runs["results"]["resume"]
     assert result.returncode == 0, result.stderr[-3000:]
     assert "at iteration 2, global_step 200" in result.stdout
@@ -130,14 +132,12 @@ def test_ippo_resumed_run_logs_what_the_uninterrupted_run_logs(ippo_runs):
 
 @needs_jaxmarl
 def test_a_checkpoint_of_the_other_script_is_refused(dpo_runs):
-    ippo = load_script("ippo_smac")
     with pytest.raises(ValueError, match=re.escape("is a checkpoint of 'dpo_smac.py', not of 'ippo_smac.py'")):
-        ippo.load_checkpoint(str(dpo_runs["kept"]), ippo.Args())
+        load_checkpoint(str(dpo_runs["kept"]), "ippo_smac.py")
     other = dpo_runs["kept"].with_name("other.cleandpo_model")
     torch.save({**torch.load(dpo_runs["kept"], weights_only=False), "script": "dpo_mpe.py"}, other)
-    dpo = load_script("dpo_smac")
     with pytest.raises(ValueError, match=re.escape("is a checkpoint of 'dpo_mpe.py', not of 'dpo_smac.py'")):
-        dpo.load_checkpoint(str(other), dpo.Args())
+        load_checkpoint(str(other), "dpo_smac.py")
 
 
 @needs_jaxmarl
@@ -146,7 +146,7 @@ def test_load_checkpoint_refuses_unreadable_and_diverged_checkpoints(dpo_runs, t
     garbage = tmp_path / "garbage.cleandpo_model"
     garbage.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="is not a readable checkpoint"):
-        module.load_checkpoint(str(garbage), module.Args())
+        load_checkpoint(str(garbage), "dpo_smac.py")
     checkpoint = torch.load(dpo_runs["kept"], weights_only=False)
     agents = dict(checkpoint["agents"])
     name = next(iter(agents))
@@ -155,9 +155,14 @@ def test_load_checkpoint_refuses_unreadable_and_diverged_checkpoints(dpo_runs, t
     diverged = tmp_path / "diverged.cleandpo_model"
     torch.save({**checkpoint, "agents": agents}, diverged)
     with pytest.raises(ValueError, match=re.escape(f"holds non-finite values in agents.{name}")):
-        module.load_checkpoint(str(diverged), module.Args())
-    args = module.load_checkpoint(str(dpo_runs["kept"]), module.Args(total_timesteps=800))[1]
-    assert (args.total_timesteps, args.map_name, args.num_envs) == (800, "2s3z", 4)  # the run's own arguments
+        load_checkpoint(str(diverged), "dpo_smac.py")
+    path = str(dpo_runs["kept"])
+    checkpoint = load_checkpoint(path, "dpo_smac.py")
+    may_change = (*RESUME_MAY_CHANGE, "eval_interval")
+    args = resume_args(checkpoint, module.Args, {"total_timesteps": 800, "eval_interval": 5}, path, may_change)
+    assert (args.total_timesteps, args.eval_interval, args.map_name, args.num_envs) == (800, 5, "2s3z", 4)
+    with pytest.raises(ValueError, match=re.escape("the saved run has --learning-rate 0.0005 (not 0.01)")):
+        resume_args(checkpoint, module.Args, {"learning_rate": 0.01}, path, may_change)
 
 
 @needs_jaxmarl
@@ -225,7 +230,7 @@ def test_sc2_checkpoint_resumes_with_new_episodes_and_evaluates(fake_sc2, tmp_pa
     assert result.returncode == 0, result.stderr[-3000:]
     (path,) = tmp_path.glob("runs/sc2_2s3z__*/*.cleandpo_model")
     checkpoint = torch.load(path, weights_only=False)
-    assert checkpoint["envs"] is None and checkpoint["eval_envs"] is None  # StarCraft II cannot save a game
+    assert checkpoint["envs"] == {"train": None, "eval": None}  # StarCraft II cannot save a game
     assert checkpoint["args"]["backend_used"] == "sc2"
 
     result = run_script("dpo_smac", ["--resume", str(path), "--total-timesteps", "30"], tmp_path, env=fake_sc2)

@@ -210,7 +210,9 @@ def test_check_args_maps_and_backends():
         module.check_args(module.Args(map_name="corridor", backend="smax"))
     with pytest.raises(ValueError, match=re.escape("--backend auto: SMAX has no map '2s3zz'; valid SMAX maps: [")):
         module.check_args(module.Args(map_name="2s3zz"))  # auto: no StarCraft II here, so SMAX's maps apply
-    assert module.check_args(module.Args(map_name="8m", backend="smax")) == "smax"
+    args = module.Args(map_name="8m")
+    module.check_args(args)  # resolves --backend auto into backend_used
+    assert args.backend_used == "smax"
 
 
 def test_check_args_sc2_without_starcraft(monkeypatch, tmp_path):
