@@ -595,7 +595,8 @@ class BatchedMaMuJoCo(BatchedEnv):
         if not isinstance(state, dict) or not {"copies", "obs", "seed_rng"} <= state.keys():
             raise ValueError(f"not a BatchedMaMuJoCo state (a dict with 'copies', 'obs', 'seed_rng'): {state!r:.80}")
         if not isinstance(state["copies"], list | tuple) or len(state["copies"]) != self.num_envs:
-            raise ValueError(f"saved state must hold a list of {self.num_envs} copies' states")
+            held = len(state["copies"]) if isinstance(state["copies"], list | tuple) else "no list of"
+            raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")
         obs = _finite_array(state["obs"], self._obs.shape, "the saved observations").astype(np.float32)
         seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
         checked = [copy._check_state(copy_state) for copy, copy_state in zip(self.copies, state["copies"], strict=True)]
