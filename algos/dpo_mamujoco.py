@@ -237,11 +237,10 @@ def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
     action_sizes = [envs.single_action_spaces[a].shape[0] for a in envs.agents]
     agents = Agents(obs_sizes, action_sizes, checkpoint["args"]["hidden_size"]).to(device)
     agents.load_state_dict(checkpoint["agents"])
-    stats = checkpoint["obs_rms"]  # the observation statistics the agents were trained with, frozen
 
     def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
         raw = padded_obs(obs, envs.agents, max(obs_sizes))
-        x = torch.as_tensor(normalize(raw, stats["mean"], stats["var"]), device=device)
+        x = torch.as_tensor(normalize(raw, checkpoint["obs_rms"]["mean"], checkpoint["obs_rms"]["var"]), device=device)
         with torch.no_grad():
             mean, logstd = agents.get_mean_logstd(x)
             action = (mean if greedy else mean + logstd.exp() * torch.randn_like(mean)).cpu().numpy()
@@ -305,8 +304,7 @@ if __name__ == "__main__":
     next_obs_np, _ = envs.reset(seed=args.seed)
     next_obs = observe(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
-    if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
+    if saved := run.saved:  # continue exactly where the saved run stood
         agents.load_state_dict(saved["agents"])
         actor_optimizer.load_state_dict(saved["actor_optimizer"])
         critic_optimizer.load_state_dict(saved["critic_optimizer"])
@@ -318,7 +316,6 @@ if __name__ == "__main__":
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
         run.restore_rng()
-    start_step = global_step  # SPS counts this process's steps only
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = mean_length = float("nan")
 
@@ -455,8 +452,7 @@ if __name__ == "__main__":
         check_finite("beta1", beta1, iteration, global_step)
         check_finite("beta2", beta2, iteration, global_step)
         beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
-        update_seconds = time.time() - update_start
-        sps = int((global_step - start_step) / (time.time() - start_time))
+        sps = int((iteration - start_iteration + 1) * args.batch_size / (time.time() - start_time))  # this process
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
@@ -469,7 +465,7 @@ if __name__ == "__main__":
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
+        writer.add_scalar("perf/update_seconds", time.time() - update_start, global_step)
         if iteration % args.log_interval == 0 or iteration == args.num_iterations:
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
