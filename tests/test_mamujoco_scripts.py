@@ -168,6 +168,19 @@ def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_
     assert "3 greedy episodes" in result.stdout, result.stdout
 
 
+def test_hopper_gifs_keep_every_fifth_frame_and_play_in_real_time(tmp_path):
+    """Hopper renders at 125 fps; GIF delays are whole centiseconds, so every 5th frame is kept, 40 ms apart."""
+    args = [*TASKS["Hopper"], *TINY_RUN, "--episode-length", "12", "--capture-video", "--video-interval", "1"]
+    result = run_script("dpo_mamujoco", [*args, "--video-size", "64"], tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    videos = sorted(tmp_path.glob("videos/*/*.gif"))
+    assert videos, "no GIF was written"
+    for video in videos:
+        with Image.open(video) as gif:
+            # an episode of at most 12 steps (Hopper may fall sooner): frames of steps 0, 5 and 10 at most
+            assert 1 <= gif.n_frames <= 3 and gif.info["duration"] == 40 and gif.size == (64, 64)
+
+
 def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tiny_run):
     """Every draw (networks, actions, env resets, minibatch order) follows --seed: a second run is the same run."""
     again = ("--exp-name", "again")  # another run folder, the same computation
