@@ -1,19 +1,25 @@
 """The SMAC scripts (algos/dpo_smac.py, algos/ippo_smac.py): end to end on SMAX 2s3z (tracked offline, copied out of
-the repository, checkpointed, deterministic), argument checks, and unit tests of the masked policy arithmetic and of
-the exclusion of dead agents.
+the repository, checkpointed, deterministic), argument checks, and unit tests of the masked policy arithmetic, of the
+losses and the beta rule against values computed by hand, and of the exclusion of dead agents.
 
-Every run uses one SMAX configuration (2s3z, 4 copies), and the runs share a JAX persistent compilation cache, so only
-the first pays the JIT compilation (~15 s here).
+SMAX costs its JIT compilation in every process; tests/conftest.py gives the whole test session one persistent
+compilation cache, and every SMAX run of this file and of tests/test_smac_resume.py uses one configuration
+(`SMAX_RUN`: 2s3z, 3 copies, as tests/test_smac.py's batch; the evaluation env as many copies), so that only the
+first process compiles. The runs are made once per session (`smax_runs`), each serving several tests: a tracked,
+saved, copied-out run is also the first half of the resume test, and the uninterrupted run beside it is also the
+same-seed twin. Tests that need them are marked slow; `pytest -m "not slow"` keeps the unit tests.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import re
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
@@ -27,10 +33,11 @@ needs_jaxmarl = pytest.mark.skipif(
     importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL (SMAX) is not installed"
 )
 
-# 2 iterations of 4 copies x 25 steps; 20-step episodes end inside every rollout; the evaluation env has as many
-# copies as the training env, so it reuses the compiled SMAX functions
-TINY_RUN = ["--map-name", "2s3z", "--num-envs", "4", "--num-steps", "25", "--total-timesteps", "200"]
-TINY_RUN += ["--update-epochs", "2", "--episode-limit", "20", "--eval-episodes", "4", "--eval-interval", "1"]
+# one compiled SMAX configuration for every run: 75 joint steps an iteration (3 copies x 25 steps), 20-step
+# episodes ending inside every rollout, a greedy evaluation after every iteration on as many copies
+SMAX_RUN = ["--map-name", "2s3z", "--backend", "smax", "--num-envs", "3", "--num-steps", "25", "--episode-limit", "20"]
+SMAX_RUN += ["--update-epochs", "2", "--eval-episodes", "3", "--eval-interval", "1"]
+ITERATION = 75
 COMMON_TAGS = {
     "charts/episodic_return",
     "charts/episodic_length",
@@ -47,86 +54,134 @@ COMMON_TAGS = {
 }
 PER_AGENT_DPO_TAGS = {f"dpo/{name}/agent_{i}" for name in ("kl", "beta1", "beta2") for i in range(5)}
 EXPECTED_TAGS = {"dpo_smac": COMMON_TAGS | PER_AGENT_DPO_TAGS, "ippo_smac": COMMON_TAGS | {"losses/clipfrac"}}
-TIMING_TAGS = ("charts/SPS", "perf/rollout_seconds", "perf/env_seconds", "perf/update_seconds", "perf/eval_seconds")
+TIMING_TAGS = {"charts/SPS", "perf/rollout_seconds", "perf/env_seconds", "perf/update_seconds", "perf/eval_seconds"}
 
 
-@pytest.fixture(scope="module")
-def jax_cache(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("jax_cache")
+def start_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.Popen:
+    """Start a script as a user would (wandb offline); `copy_out` first copies it into `cwd`, outside the repository.
 
-
-def start_script(script: str, args: list[str], cwd: Path, jax_cache: Path, copy_out: bool = False) -> subprocess.Popen:
-    """Start a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
+    The JAX cache of tests/conftest.py reaches it through the inherited environment.
+    """
     path = ALGOS / f"{script}.py"
     if copy_out:
         path = Path(shutil.copy(path, cwd / path.name))
-    environment = {
-        **os.environ,
-        "WANDB_MODE": "offline",
-        "WANDB_DIR": str(cwd),
-        "WANDB_SILENT": "true",
-        "JAX_COMPILATION_CACHE_DIR": str(jax_cache),
-    }
+    environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
     return subprocess.Popen(
-        [sys.executable, str(path), *args],
-        cwd=cwd,
-        env=environment,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        [sys.executable, str(path), *args], cwd=cwd, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
 
 
 def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
-    stdout, stderr = process.communicate(timeout=300)
-    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+    stdout, stderr = process.communicate(timeout=600)
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout.decode(), stderr.decode())
+
+
+@dataclass
+class ScriptRun:
+    folder: Path  # the run's working folder (its runs/ and wandb/ inside)
+    result: subprocess.CompletedProcess
+    checkpoint: Path | None = None  # a copy of the checkpoint the run ended with, kept from later resumes
+
+
+def run_together(tmp_path_factory, plans: dict[str, tuple[str, list[str], Path | None, bool]]) -> dict[str, ScriptRun]:
+    """Run scripts side by side: {name: (script, args, folder or None for a new one, copy_out)}."""
+    started = {}
+    for name, (script, args, folder, copy_out) in plans.items():
+        folder = folder or tmp_path_factory.mktemp(name)
+        started[name] = (folder, start_script(script, args, folder, copy_out))
+    runs = {name: ScriptRun(folder, finish(process)) for name, (folder, process) in started.items()}
+    for name, run in runs.items():
+        assert run.result.returncode == 0, f"{name}: {run.result.stderr[-3000:]}"
+    return runs
+
+
+def keep_checkpoint(run: ScriptRun, tmp_path_factory) -> None:
+    (checkpoint,) = run.folder.glob("runs/*/*.cleandpo_model")
+    run.checkpoint = tmp_path_factory.mktemp("kept") / checkpoint.name
+    run.checkpoint.write_bytes(checkpoint.read_bytes())
+
+
+_SESSION_RUNS: dict[str, dict[str, ScriptRun]] = {}  # made once per session, whichever test file asks first
+
+
+def smax_runs(tmp_path_factory) -> dict[str, ScriptRun]:
+    """The SMAX runs both files read.
+
+    - dpo: copied out of the repository, `--backend auto` (must pick smax here and say so), tracked offline, saved
+      after its 2 iterations (mid-episode; `checkpoint` keeps that file), then resumed to 3 in its folder;
+    - dpo_resumed: that resumed run (`--no-track`, which --resume may change);
+    - dpo_whole: the repository's copy, same seed, 3 iterations, neither tracked nor saved: what the resumed run
+      must log, and whose first 2 iterations the tracked, saved, copied-out run must log;
+    - dpo_seed2: another seed, one iteration;
+    - ippo: copied out, `--backend smax`, saved after 2 iterations.
+    The first run goes alone and fills the compilation cache; the rest start from compiled functions.
+    """
+    if "smax" not in _SESSION_RUNS:
+        two, three = ["--total-timesteps", str(2 * ITERATION)], ["--total-timesteps", str(3 * ITERATION)]
+        tracked = [*SMAX_RUN, "--backend", "auto", "--track", "--save-model", *two]  # tyro takes the later --backend
+        runs = run_together(tmp_path_factory, {"dpo": ("dpo_smac", tracked, None, True)})
+        keep_checkpoint(runs["dpo"], tmp_path_factory)
+        (saved,) = runs["dpo"].folder.glob("runs/*/*.cleandpo_model")
+        plans = {
+            "dpo_resumed": ("dpo_smac", ["--resume", str(saved), "--no-track", *three], runs["dpo"].folder, False),
+            "dpo_whole": ("dpo_smac", [*SMAX_RUN, *three], None, False),
+            "dpo_seed2": ("dpo_smac", [*SMAX_RUN, "--seed", "2", "--total-timesteps", str(ITERATION)], None, False),
+            "ippo": ("ippo_smac", [*SMAX_RUN, "--save-model", *two], None, True),
+        }
+        runs.update(run_together(tmp_path_factory, plans))
+        keep_checkpoint(runs["ippo"], tmp_path_factory)
+        _SESSION_RUNS["smax"] = runs
+    return _SESSION_RUNS["smax"]
+
+
+def ippo_resume_runs(tmp_path_factory) -> dict[str, ScriptRun]:
+    """IPPO's resume pair (a slow test's only): `ippo`'s checkpoint resumed to 3 iterations, and 3 uninterrupted."""
+    if "ippo" not in _SESSION_RUNS:
+        ippo = smax_runs(tmp_path_factory)["ippo"]
+        (saved,) = ippo.folder.glob("runs/*/*.cleandpo_model")
+        three = ["--total-timesteps", str(3 * ITERATION)]
+        plans = {
+            "ippo_resumed": ("ippo_smac", ["--resume", str(saved), *three], ippo.folder, False),
+            "ippo_whole": ("ippo_smac", [*SMAX_RUN, *three], None, False),
+        }
+        _SESSION_RUNS["ippo"] = run_together(tmp_path_factory, plans)
+    return _SESSION_RUNS["ippo"]
+
+
+def learned(folder: Path, up_to: int | None = None) -> dict[str, list[tuple[int, float]]]:
+    """The logged scalars that do not depend on the wall clock (up to global_step `up_to`)."""
+    logged = {tag: values for tag, values in scalars(folder).items() if tag not in TIMING_TAGS}
+    if up_to is not None:
+        logged = {tag: [(s, v) for s, v in values if s <= up_to] for tag, values in logged.items()}
+    return logged
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, jax_cache) -> dict[str, tuple[Path, subprocess.CompletedProcess]]:
-    """The script runs the end-to-end tests read, made once: one fills the JAX cache, then the rest run together.
-
-    - dpo: copied out of the repository, `--backend auto` (must pick smax here and say so), tracked offline, saved;
-    - ippo: copied out, `--backend smax`, saved;
-    - dpo_again: the repository's copy, same seed, no tracking or saving (none of which may change what is learned);
-    - dpo_seed2: another seed, one iteration.
-    """
-    folders = {name: tmp_path_factory.mktemp(name) for name in ("dpo", "ippo", "dpo_again", "dpo_seed2")}
-    one_iteration = [*TINY_RUN, "--total-timesteps", "100"]  # the same compiled env; tyro takes the later value
-    plans = {
-        "dpo": ("dpo_smac", [*TINY_RUN, "--backend", "auto", "--seed", "1", "--track", "--save-model"], True),
-        "ippo": ("ippo_smac", [*TINY_RUN, "--backend", "smax", "--seed", "1", "--save-model"], True),
-        "dpo_again": ("dpo_smac", [*TINY_RUN, "--backend", "smax", "--seed", "1"], False),
-        "dpo_seed2": ("dpo_smac", [*one_iteration, "--backend", "smax", "--seed", "2"], False),
-    }
-    results = {}
-    for batch in (["dpo_again"], ["dpo", "ippo", "dpo_seed2"]):  # wandb's start-up wait overlaps the others
-        started = {name: start_script(*plans[name][:2], folders[name], jax_cache, plans[name][2]) for name in batch}
-        results.update({name: finish(process) for name, process in started.items()})
-    for name, result in results.items():
-        assert result.returncode == 0, f"{name}: {result.stderr[-3000:]}"
-    return {name: (folders[name], results[name]) for name in plans}
+def runs(tmp_path_factory) -> dict[str, ScriptRun]:
+    return smax_runs(tmp_path_factory)
 
 
 # --- end to end ------------------------------------------------------------------------------------------------------
 
 
 @needs_jaxmarl
+@pytest.mark.slow
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_copied_out_script_trains_logs_and_saves(script, runs):
-    folder, result = runs["dpo" if script == "dpo_smac" else "ippo"]
-    assert "final episodic return" in result.stdout and "greedy evaluation" in result.stdout
+    run = runs["dpo" if script == "dpo_smac" else "ippo"]
+    assert "final episodic return" in run.result.stdout and "greedy evaluation" in run.result.stdout
+    assert re.search(r"^logging to runs/smax_2s3z__\S+ \(150 joint steps\)", run.result.stdout, re.M)
     if script == "dpo_smac":  # the tracked run, through --backend auto
-        assert "backend='smax' for '2s3z'" in result.stderr
-        (offline_run,) = (folder / "wandb").glob("offline-run-*")
+        assert "backend='smax' for '2s3z'" in run.result.stderr
+        (offline_run,) = (run.folder / "wandb").glob("offline-run-*")
         assert list(offline_run.glob("*.wandb")), "wandb offline run holds no run file"
 
-    logged = scalars(folder)
-    assert EXPECTED_TAGS[script] <= set(logged), EXPECTED_TAGS[script] - set(logged)
+    logged = learned(run.folder, up_to=2 * ITERATION)  # dpo's folder also holds its resumed third iteration
+    assert EXPECTED_TAGS[script] <= set(scalars(run.folder)), EXPECTED_TAGS[script] - set(scalars(run.folder))
     assert all(np.isfinite(v) for values in logged.values() for _, v in values)
-    # steps count joint steps of all copies: 2 iterations x 4 copies x 25 steps; the greedy evaluation runs each one
-    assert [s for s, _ in logged["charts/episodic_return"]] == [100, 200]
-    assert [s for s, _ in logged["eval/win_rate"]] == [100, 200]
+    # steps count joint steps of all copies: 2 iterations x 3 copies x 25 steps; the greedy evaluation runs each one
+    assert [s for s, _ in logged["charts/episodic_return"]] == [ITERATION, 2 * ITERATION]
+    assert [s for s, _ in logged["eval/win_rate"]] == [ITERATION, 2 * ITERATION]
     # the episode limit reaches the env; SMAX's return is the enemy health removed (<= 1) plus 1 for a win
     assert all(1 <= v <= 20 for _, v in logged["charts/episodic_length"])
     for tag in ("charts/episodic_return", "eval/episodic_return"):
@@ -135,23 +190,22 @@ def test_copied_out_script_trains_logs_and_saves(script, runs):
         assert all(0 <= v <= 1 for _, v in logged[tag]), logged[tag]
     assert all(v >= 0 for _, v in logged["losses/entropy"])
 
-    (model,) = folder.glob("runs/smax_2s3z__*/*.cleandpo_model")
-    checkpoint = torch.load(model, weights_only=False)
-    assert checkpoint["global_step"] == 200 and checkpoint["args"]["map_name"] == "2s3z"
-    assert checkpoint["args"]["backend_used"] == "smax"
+    checkpoint = torch.load(run.checkpoint, weights_only=False)
+    assert checkpoint["global_step"] == 2 * ITERATION and checkpoint["args"]["map_name"] == "2s3z"
+    assert checkpoint["args"]["backend_used"] == "smax" and checkpoint["script"] == f"{script}.py"
     agents = load_script(script).Agents(5, 127, 10, hidden=128)  # SMAX 2s3z: 5 agents, 127 observations, 10 actions
     agents.load_state_dict(checkpoint["agents"])
 
 
 @needs_jaxmarl
+@pytest.mark.slow
 def test_same_seed_gives_identical_scalars_and_another_seed_differs(runs):
-    logs = [
-        {tag: v for tag, v in scalars(runs[name][0]).items() if tag not in TIMING_TAGS} for name in ("dpo", "dpo_again")
-    ]
-    assert logs[0] == logs[1]
-    seed_two = scalars(runs["dpo_seed2"][0])
-    assert seed_two["charts/episodic_return"][0] != logs[0]["charts/episodic_return"][0]
-    assert seed_two["eval/episodic_return"][0] != logs[0]["eval/episodic_return"][0]
+    """Tracking, saving, `--backend auto` and running a copy outside the repository change nothing that is learned."""
+    tracked, plain = learned(runs["dpo"].folder, 2 * ITERATION), learned(runs["dpo_whole"].folder, 2 * ITERATION)
+    assert tracked == plain and len(plain["losses/kl"]) == 2
+    seed_two = scalars(runs["dpo_seed2"].folder)
+    assert seed_two["charts/episodic_return"][0] != plain["charts/episodic_return"][0]
+    assert seed_two["eval/episodic_return"][0] != plain["eval/episodic_return"][0]
 
 
 # each also goes through check_args in-process below; here, that the scripts stop before creating anything
@@ -162,16 +216,19 @@ BAD_ARGUMENTS = [
 
 
 @needs_jaxmarl
-def test_bad_arguments_fail_before_any_work(tmp_path, jax_cache):
+@pytest.mark.slow
+def test_bad_arguments_fail_before_any_work(tmp_path):
     folders = [tmp_path / str(i) for i in range(len(BAD_ARGUMENTS))]
     started = []
     for folder, (script, args, _) in zip(folders, BAD_ARGUMENTS, strict=True):
         folder.mkdir()
-        started.append(start_script(script, [*args, "--track"], folder, jax_cache))
+        started.append(start_script(script, [*args, "--track"], folder))
     for folder, process, (script, args, message) in zip(folders, started, BAD_ARGUMENTS, strict=True):
         result = finish(process)
-        assert result.returncode != 0, (script, args)
-        assert message in result.stderr, result.stderr[-2000:]
+        assert result.returncode == 2, (script, args)
+        assert "Traceback" not in result.stderr, result.stderr[-2000:]
+        last_line = result.stderr.strip().splitlines()[-1]  # the one line Run prints (JaxMARL may print banners first)
+        assert last_line.startswith(f"error: {message}"), result.stderr[-2000:]
         assert not (folder / "runs").exists() and not (folder / "wandb").exists()
 
 
@@ -189,6 +246,10 @@ def test_bad_arguments_fail_before_any_work(tmp_path, jax_cache):
         ("dpo_smac", {"backend": "pysc2"}, "--backend 'pysc2' is not a backend; valid: auto, smax, sc2"),
         ("ippo_smac", {"backend": "starcraft"}, "--backend 'starcraft' is not a backend; valid: auto, smax, sc2"),
         ("ippo_smac", {"num_minibatches": 7}, "--num-minibatches 7 must divide the batch"),
+        ("dpo_smac", {"total_timesteps": 99}, "--total-timesteps 99 is less than one iteration"),
+        ("ippo_smac", {"gamma": 1.5}, "--gamma must be in [0, 1], got 1.5"),
+        ("dpo_smac", {"gae_lambda": -0.1}, "--gae-lambda must be in [0, 1], got -0.1"),
+        ("dpo_smac", {"ent_coef": -1.0}, "--ent-coef must be >= 0, got -1.0"),
     ],
 )
 def test_check_args_names_the_bad_value(script, changes, message):
@@ -213,6 +274,12 @@ def test_check_args_maps_and_backends():
     args = module.Args(map_name="8m")
     module.check_args(args)  # resolves --backend auto into backend_used
     assert args.backend_used == "smax"
+    # a resumed run (its saved backend_used) must still resolve to the backend it trained on
+    module.check_args(module.Args(map_name="8m", backend_used="smax", resume="saved.cleandpo_model"))
+    with pytest.raises(
+        ValueError, match=re.escape("the run used backend 'sc2', but --backend auto resolves to 'smax'")
+    ):
+        module.check_args(module.Args(map_name="8m", backend_used="sc2", resume="saved.cleandpo_model"))
 
 
 def test_check_args_sc2_without_starcraft(monkeypatch, tmp_path):
@@ -404,3 +471,72 @@ def test_plain_adam_step_would_move_a_gradient_free_agent(dpo):
     (layer(x)[0].sum()).backward()  # only agent 0 has a loss now
     optimizer.step()
     assert not torch.equal(layer.weight.detach()[1], kept)
+
+
+# --- the losses and the beta rule, by hand -------------------------------------------------------------------------
+
+
+def test_dpo_loss_over_alive_samples_matches_hand_computation(dpo):
+    ratio = torch.tensor([[1.0, 2.0, 1.5], [3.0, 0.5, 0.5], [2.0, 1.0, 4.0]])  # (batch 3, agents 3)
+    advantages = torch.tensor([[0.6, -1.0, 3.0], [0.0, 1.0, 2.0], [9.0, 4.0, 1.0]])
+    kl = torch.tensor([[0.09, 0.0, 1.0], [0.0, 7.0, 2.0], [5.0, 0.4, 3.0]])
+    alive = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # agent 2 is dead throughout
+    beta1, beta2 = torch.tensor([1.0, 0.5, 0.25]), torch.tensor([2.0, 10.0, 1.0])
+    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, alive, beta1, beta2)
+    # N = 3. agent 0 (samples 0, 1): surrogate (0.6 + 0) / 2 / 3 = 0.1; D = 0.045 -> -0.1 + sqrt(0.045) + 2 * 0.045
+    # agent 1 (samples 0, 2): surrogate (-2 + 4) / 2 / 3 = 1/3; D = 0.2 -> -1/3 + 0.5 * sqrt(0.2) + 10 * 0.2
+    # agent 2 (none): surrogate and D are 0 -> 0.25 * sqrt(1e-12), the offset that keeps d sqrt(D)/dD finite
+    expected = torch.tensor([-0.1 + math.sqrt(0.045) + 0.09, -1 / 3 + 0.5 * math.sqrt(0.2) + 2.0, 0.25e-6])
+    torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(mean_kl, torch.tensor([0.045, 0.2, 0.0]))
+
+
+def test_dpo_loss_clamps_a_rounding_negative_kl_before_the_root(dpo):
+    kl = torch.tensor([[-1e-9], [-3e-9]])
+    loss, mean_kl = dpo.dpo_policy_loss(
+        torch.ones(2, 1), torch.zeros(2, 1), kl, torch.ones(2, 1), torch.ones(1), torch.ones(1)
+    )
+    assert mean_kl.item() == 0.0 and torch.isfinite(loss).all()
+    torch.testing.assert_close(loss, torch.tensor([1e-6]))  # sqrt(0 + 1e-12)
+
+
+def test_beta_rule_at_and_around_the_band_edges_and_for_inactive_agents(dpo):
+    # d_target 0.02, delta 1.5: the band is [0.02 / 1.5, 0.03]; its edges leave the betas unchanged; agents without
+    # an alive sample (the last two) keep theirs whatever their (unmeasured) KL reads; 1.6e-6 / 2 clamps to BETA_MIN
+    beta1 = torch.tensor([0.01, 0.01, 0.01, 0.01, 0.01, 1.6e-6, 8e5, 0.01, 0.01])
+    beta2 = torch.tensor([0.04, 0.04, 0.04, 0.04, 0.04, 1.6e-6, 8e5, 0.04, 0.04])
+    kl = torch.tensor([0.0301, 0.03, 0.02, 0.02 / 1.5, 0.013, 0.0, 1.0, 0.0, 1.0])
+    active = torch.tensor([True] * 7 + [False, False])
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, active, d_target=0.02, delta=1.5, omega=2.0)
+    minimum, maximum = dpo.BETA_MIN, dpo.BETA_MAX
+    exact = {"rtol": 1e-6, "atol": 0.0}  # the default atol (1e-5) would not tell 0.8e-6 from BETA_MIN
+    torch.testing.assert_close(
+        new1, torch.tensor([0.02, 0.01, 0.01, 0.01, 0.005, minimum, maximum, 0.01, 0.01]), **exact
+    )
+    torch.testing.assert_close(
+        new2, torch.tensor([0.08, 0.04, 0.04, 0.04, 0.02, minimum, maximum, 0.04, 0.04]), **exact
+    )
+    assert (dpo.BETA_MIN, dpo.BETA_MAX) == (1e-6, 1e6)
+    # another omega and band
+    new1, new2 = dpo.adapt_betas(
+        torch.tensor([0.1, 0.1]),
+        torch.tensor([1.0, 1.0]),
+        torch.tensor([1.0, 0.0]),
+        torch.ones(2, dtype=torch.bool),
+        d_target=0.1,
+        delta=2.0,
+        omega=5.0,
+    )
+    torch.testing.assert_close(new1, torch.tensor([0.5, 0.02]))
+    torch.testing.assert_close(new2, torch.tensor([5.0, 0.2]))
+
+
+def test_ippo_clip_loss_over_alive_samples_matches_hand_computation():
+    ippo = load_script("ippo_smac")
+    ratio = torch.tensor([[1.3, 0.7, 2.0], [0.7, 1.3, 2.0], [5.0, 1.0, 2.0]])
+    advantages = torch.tensor([[1.0, 1.0, 1.0], [-2.0, -2.0, 1.0], [1.0, 1.0, 1.0]])
+    alive = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    loss = ippo.ppo_policy_loss(ratio, advantages, alive, clip_coef=0.1)
+    # agent 0 (samples 0, 1): max(-1.3, -1.1) = -1.1; max(1.4, 1.8) = 1.8 -> mean 0.35 (sample 2's ratio 5 unused)
+    # agent 1 (all): -0.7 ; max(2.6, 2.2) = 2.6 ; max(-1.0, -1.0) = -1.0 -> mean 0.3; agent 2 (none): 0
+    torch.testing.assert_close(loss, torch.tensor([0.35, 0.3, 0.0]))
