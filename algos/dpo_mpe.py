@@ -15,12 +15,14 @@ BETA_MIN, BETA_MAX, KL_EPS = 1e-6, 1e6, 1e-12  # betas kept finite; sqrt(D + KL_
 
 @dataclass
 class Args(ExperimentArgs):
-    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+    """Command-line options; the experiment block (seed, track, save-model, resume, ...) comes first."""
 
     capture_video: bool = False
     """whether to record episodes of env copy 0 as GIFs into `videos/{run_name}` (and to wandb when tracking)"""
     video_interval: int = 50
     """record the next episode of copy 0 every this many iterations (from the first)"""
+    log_interval: int = 10
+    """print a progress line every this many iterations"""
 
     # Task
     env_id: str = "simple_spread"
@@ -228,15 +230,12 @@ if __name__ == "__main__":
     next_obs = to_tensor(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
-        agents.load_state_dict(saved["agents"])
-        actor_optimizer.load_state_dict(saved["actor_optimizer"])
-        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        saved = run.restore(
+            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
+        )
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
-        envs.set_state(saved["envs"])
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-        run.restore_rng()
     start_step = global_step  # SPS counts this process's steps only
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = success_rate = float("nan")
@@ -394,12 +393,12 @@ if __name__ == "__main__":
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
             run.save(
-                agents=agents.state_dict(),
-                actor_optimizer=actor_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(),
+                agents=agents,
+                actor_optimizer=actor_optimizer,
+                critic_optimizer=critic_optimizer,
                 beta1=beta1,
                 beta2=beta2,
-                envs=envs.get_state(),
+                envs=envs,
                 next_obs=next_obs,
                 next_done=next_done,
             )

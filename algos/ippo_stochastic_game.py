@@ -22,7 +22,7 @@ from cleandpo.vector import VectorEnv
 
 @dataclass
 class Args(ExperimentArgs):
-    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+    """Command-line options; the experiment block (seed, track, save-model, resume, ...) comes first."""
 
     log_interval: int = 10
     """print a progress line every this many iterations"""
@@ -213,15 +213,12 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
-        agents.load_state_dict(saved["agents"])
-        actor_optimizer.load_state_dict(saved["actor_optimizer"])
-        critic_optimizer.load_state_dict(saved["critic_optimizer"])
-        envs.set_state(saved["envs"])
+        saved = run.restore(
+            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
+        )
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-        run.restore_rng()
     true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
     start_step = global_step  # SPS counts this process's steps only
 
@@ -367,10 +364,10 @@ if __name__ == "__main__":
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
             run.save(
-                agents=agents.state_dict(),
-                actor_optimizer=actor_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(),
-                envs=envs.get_state(),
+                agents=agents,
+                actor_optimizer=actor_optimizer,
+                critic_optimizer=critic_optimizer,
+                envs=envs,
                 next_obs=next_obs,
                 next_done=next_done,
                 previous_true_return=previous_true_return,

@@ -14,7 +14,7 @@ from cleandpo.vector import VectorEnv
 
 @dataclass
 class Args(ExperimentArgs):
-    """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
+    """Command-line options; the experiment block (seed, track, save-model, resume, ...) comes first."""
 
     save_interval: int = 1000
     """vector steps (one step of every copy) between checkpoints when `--save-model` is on"""
@@ -214,10 +214,7 @@ if __name__ == "__main__":
     previous_true_return, non_decreasing, evaluations = None, 0, 0
     td_loss = old_val = torch.zeros(())
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
-        q_network.load_state_dict(saved["q_network"])
-        target_network.load_state_dict(saved["target_network"])
-        optimizer.load_state_dict(saved["optimizer"])
+        saved = run.restore(q_network=q_network, target_network=target_network, optimizer=optimizer, envs=envs)
         replay = saved["replay"]
         filled = len(replay["actions"])
         # observations are one-hot states (the env's contract), so the memory is saved as state indices
@@ -225,12 +222,10 @@ if __name__ == "__main__":
         rb_next_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["next_obs_states"]]
         rb_actions[:filled], rb_rewards[:filled] = replay["actions"], replay["rewards"]
         rb_terminated[:filled], rb_pos, rb_full = replay["terminated"], replay["pos"], replay["full"]
-        envs.set_state(saved["envs"])
         obs = saved["obs"]
         start_vector_step, gradient_steps = saved["vector_step"] + 1, saved["gradient_steps"]
         episode_returns = list(saved["episode_returns"])
         previous_true_return, non_decreasing, evaluations = saved["monotonic"]
-        run.restore_rng()
     start_step = start_vector_step * args.num_envs  # SPS counts this process's steps only
     for vector_step in range(start_vector_step, num_vector_steps):
         global_step = (vector_step + 1) * args.num_envs
@@ -322,9 +317,9 @@ if __name__ == "__main__":
             run.save(
                 vector_step=vector_step,
                 gradient_steps=gradient_steps,
-                q_network=q_network.state_dict(),
-                target_network=target_network.state_dict(),
-                optimizer=optimizer.state_dict(),
+                q_network=q_network,
+                target_network=target_network,
+                optimizer=optimizer,
                 replay={
                     "obs_states": rb_obs[:filled].argmax(-1).astype(np.int32),
                     "next_obs_states": rb_next_obs[:filled].argmax(-1).astype(np.int32),
@@ -334,7 +329,7 @@ if __name__ == "__main__":
                     "pos": rb_pos,
                     "full": rb_full,
                 },
-                envs=envs.get_state(),
+                envs=envs,
                 obs=obs,
                 episode_returns=list(episode_returns),
                 monotonic=(previous_true_return, non_decreasing, evaluations),

@@ -20,7 +20,7 @@ from types import ModuleType
 import numpy as np
 
 import cleandpo
-from cleandpo.run import check_files, saved_args
+from cleandpo.run import check_files, game_optimum, saved_args
 
 RATE_INFOS = {"success": "success_rate", "battle_won": "win_rate"}
 
@@ -143,7 +143,7 @@ def evaluate(
     game = getattr(envs.env, "game", None)
     if game is not None and hasattr(module, "policy_table"):
         result["exact_return"] = exact_return(module, checkpoint, envs, greedy)
-        result["optimal_return"] = game.optimal_return()[0]
+        result["optimal_return"] = game_optimum(game)
     if video is not None:
         from PIL import Image
 

@@ -426,7 +426,7 @@ def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> tor
     return norms
 
 
-def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
+def save_gif(frames: list[np.ndarray], path: str, fps: float) -> None:
     """Frames (H, W, 3) uint8 as a looping GIF; Pillow is all it needs (wandb's own encoder wants moviepy)."""
     from PIL import Image
 
@@ -435,28 +435,37 @@ def save_gif(frames: list[np.ndarray], path: str, fps: int) -> None:
 
 
 class VideoRecorder:
-    """GIFs of env copy 0: armed every `interval` iterations, a recording starts at copy 0's next episode start."""
+    """GIFs of env copy 0: armed every `interval` iterations, a recording starts at copy 0's next episode start.
+
+    GIF frame delays are whole centiseconds and viewers slow delays under 20 ms, so an env rendering faster than
+    25 fps keeps every k-th frame, k = round(render_fps / 25), and the GIF plays at render_fps / k (real time).
+    """
 
     def __init__(self, run: Run, env: Any, enabled: bool, interval: int):
         self.run, self.env, self.enabled, self.interval = run, env, enabled, interval
         self.frames: list[np.ndarray] | None = None  # frames of the episode being recorded, None when not recording
         self.at_start = True  # copy 0 is at the first step of an episode: where a recording may begin
+        self.fps = env.metadata["render_fps"] if enabled else 1
+        self.every = max(1, round(self.fps / 25))
+        self.steps = 0  # steps of the recorded episode so far
 
     def arm(self, iteration: int) -> None:
         """At an iteration's start: arm a recording every `interval` iterations (one in progress is kept)."""
         if self.enabled and (iteration - 1) % self.interval == 0 and not self.frames:
-            self.frames = []
+            self.frames, self.steps = [], 0
 
     def frame(self) -> None:
         """Before each env step: the frame copy 0 shows, while recording."""
         if self.frames is not None and (self.frames or self.at_start):
-            self.frames.append(self.env.render())
+            if self.steps % self.every == 0:
+                self.frames.append(self.env.render())
+            self.steps += 1
 
     def stepped(self, copy0_done: bool, global_step: int) -> None:
         """After each env step: an episode of copy 0 that ended is written (its last frame is lost to the reset)."""
         self.at_start = copy0_done
         if self.frames and copy0_done:
-            self.run.save_gif(self.frames, global_step, self.env.metadata["render_fps"])
+            self.run.save_gif(self.frames, global_step, self.fps / self.every)
             self.frames = None
 
 
@@ -606,6 +615,17 @@ class Run:
         print(f"logging to {self.folder} ({args.total_timesteps:,} joint steps){saving}", flush=True)
         return self.writer
 
+    def restore(self, **objects: Any) -> dict:
+        """Load the saved run into `objects`, each by the name `save` stored it under (`set_state` for envs,
+        `load_state_dict` for networks and optimizers), continue its random streams, and return the checkpoint.
+
+        Call it last, after everything that draws random numbers at start-up (it calls `restore_rng`).
+        """
+        for name, target in objects.items():
+            (target.set_state if hasattr(target, "set_state") else target.load_state_dict)(self.saved[name])
+        self.restore_rng()
+        return self.saved
+
     def restore_rng(self) -> None:
         """Continue the saved run's random streams; call after everything that draws random numbers at start-up."""
         rng = self.saved["rng"]
@@ -629,12 +649,20 @@ class Run:
         return False
 
     def save(self, **state: Any) -> None:
-        """Write the checkpoint: `state` (the script's networks, optimizers, env state, ...) plus what resuming needs.
+        """Write the checkpoint: `state` (the script's networks, optimizers, envs, tensors...) and what resuming needs.
+
+        Objects with `state_dict()` (networks, optimizers) or `get_state()` (envs) are stored as what those return;
+        anything else as it is.
 
         Added here: the format version, script name, args, run name, wandb id, iteration, global step, RNG states and
         the sha256 of the input files named in `files`. A Ctrl-C that waited for this save stops the run afterwards.
         """
         global_step, iteration = self.progress
+        for name, value in state.items():
+            if hasattr(value, "state_dict"):
+                state[name] = value.state_dict()
+            elif hasattr(value, "get_state"):
+                state[name] = value.get_state()
         checkpoint = {
             **state,
             "format": CHECKPOINT_FORMAT,
@@ -656,7 +684,7 @@ class Run:
         """Records copy 0's episodes as GIFs (see VideoRecorder); does nothing when not `enabled`."""
         return VideoRecorder(self, env, enabled, interval)
 
-    def save_gif(self, frames: list[np.ndarray], global_step: int, fps: int) -> str:
+    def save_gif(self, frames: list[np.ndarray], global_step: int, fps: float) -> str:
         """Write videos/NAME/step_N.gif (and log it to wandb when tracking); returns the path."""
         folder = os.path.join("videos", self.name)
         os.makedirs(folder, exist_ok=True)

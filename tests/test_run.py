@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from scripts_support import ALGOS, load_script, run_script
@@ -309,3 +310,25 @@ def test_evaluate_finds_the_script_by_name_not_by_a_stored_path(tmp_path):
     torch.save(content, checkpoint)
     with pytest.raises(ValueError, match=r"the script 'no_such_script.py' that wrote this checkpoint is in none of"):
         evaluate.evaluate(str(checkpoint), episodes=2)
+
+
+def test_video_recorder_keeps_every_kth_frame_of_a_fast_rendering_env(in_process, tmp_path):
+    """GIF delays are whole centiseconds: a 100 fps env keeps every 4th frame and plays at 25 fps (real time)."""
+    from PIL import Image
+
+    module = load_script("dpo_mpe")
+    run = in_process([*TINY, "--total-timesteps", "20", "--capture-video", "--video-interval", "1"])
+    envs = run.make_env(module.make_env)
+    envs.env.metadata = {**envs.env.metadata, "render_fps": 100}  # as fast as MaMuJoCo's Hopper (125)
+    run.open()
+    video = run.video_recorder(envs.env, enabled=True, interval=1)
+    envs.reset(seed=0)
+    video.arm(1)
+    for step in range(1, 6):  # one 5-step episode of copy 0
+        video.frame()
+        _, _, _, _, infos = envs.step({agent: np.full(2, 1 + step % 4) for agent in envs.agents})  # moving
+        video.stepped(bool(infos["done"][0]), global_step=2 * step)
+    (gif,) = (tmp_path / "videos").glob("*/step_10.gif")
+    with Image.open(gif) as image:
+        assert image.n_frames == 2 and image.info["duration"] == 40  # steps 0 and 4 of the episode
+    run.close()
