@@ -304,11 +304,12 @@ if __name__ == "__main__":
         agents.load_state_dict(saved["agents"])
         actor_optimizer.load_state_dict(saved["actor_optimizer"])
         critic_optimizer.load_state_dict(saved["critic_optimizer"])
-        if saved["envs"]["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
+        saved_envs = saved["envs"] if "format" in saved else {"train": saved["envs"], "eval": saved["eval_envs"]}
+        if saved_envs["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
             print("note: this backend saves no env state; the resumed run starts new episodes")
         else:
-            envs.set_state(saved["envs"]["train"])
-            eval_envs.set_state(saved["envs"]["eval"])
+            envs.set_state(saved_envs["train"])
+            eval_envs.set_state(saved_envs["eval"])
             next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
             next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1

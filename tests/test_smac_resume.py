@@ -199,3 +199,17 @@ def test_unreadable_and_diverged_checkpoints_are_refused_and_resume_keeps_the_ru
         resume_args(checkpoint, module.Args, {"learning_rate": 0.01}, path, may_change)
     with pytest.raises(ValueError, match=re.escape("the saved run has --eval-episodes 2 (not 3)")):
         resume_args(checkpoint, module.Args, {"eval_episodes": 3}, path, may_change)  # the eval env's own state
+
+
+def test_a_checkpoint_of_the_scripts_before_cleandpo_run_resumes(sc2_run, fake_sc2, tmp_path):
+    """Format 0 (no `format` key, the two env states as `envs` and `eval_envs`): what the scripts wrote before."""
+    checkpoint = torch.load(sc2_run["kept"], weights_only=False)
+    old = {key: value for key, value in checkpoint.items() if key not in ("format", "file_sha256")}
+    old |= {"envs": None, "eval_envs": None, "script_path": "/elsewhere/algos/dpo_smac.py"}
+    path = tmp_path / "old.cleandpo_model"
+    torch.save(old, path)
+    result = run_script("dpo_smac", ["--resume", str(path), "--total-timesteps", "30"], tmp_path, env=fake_sc2)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "at iteration 2, global_step 20" in result.stdout and "starts new episodes" in result.stdout
+    (saved,) = tmp_path.glob("runs/sc2_2s3z__*/*.cleandpo_model")  # the run's own folder, here under tmp_path
+    assert torch.load(saved, weights_only=False)["format"] == 1  # saved again, in today's layout
