@@ -209,6 +209,7 @@ if __name__ == "__main__":
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -230,9 +231,7 @@ if __name__ == "__main__":
     next_obs = to_tensor(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(
-            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
-        )
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
@@ -264,10 +263,8 @@ if __name__ == "__main__":
             logprobs[step] = all_logprobs
 
             # TRY NOT TO MODIFY: execute the game and log data.
-            action_np = action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            )
+            agent_actions = dict(zip(agent_ids, action.cpu().numpy().T, strict=True))  # agent -> (num_envs,)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(agent_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
@@ -359,8 +356,7 @@ if __name__ == "__main__":
                 actor_optimizer.step()
                 critic_optimizer.step()
 
-        # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over the whole batch
-        with torch.no_grad():
+        with torch.no_grad():  # DPO: adapt each agent's betas to its KL(pi_old || pi_new) over the whole batch
             iteration_kl = categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
         for i in range(num_agents):
@@ -387,21 +383,12 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"episodic_return={mean_return:.2f} success_rate={success_rate:.2f} "
-                f"kl={iteration_kl.mean().item():.4f} beta1={beta1.mean().item():.3g}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents,
-                actor_optimizer=actor_optimizer,
-                critic_optimizer=critic_optimizer,
-                beta1=beta1,
-                beta2=beta2,
-                envs=envs,
-                next_obs=next_obs,
-                next_done=next_done,
-            )
+            run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
     envs.close()

@@ -110,16 +110,8 @@ def check_args(args: Args) -> None:
 
 
 def make_env(args: Args) -> VectorEnv:
-    return VectorEnv(
-        stochastic_game.batched_env(
-            num_envs=args.num_envs,
-            game_path=args.game_path,
-            seed=args.game_seed,
-            num_states=args.num_states,
-            num_agents=args.num_agents,
-            num_actions=args.num_actions,
-        )
-    )
+    sizes = dict(num_states=args.num_states, num_agents=args.num_agents, num_actions=args.num_actions)  # if generated
+    return VectorEnv(stochastic_game.batched_env(args.num_envs, game_path=args.game_path, seed=args.game_seed, **sizes))
 
 
 class AgentLinear(nn.Module):
@@ -203,8 +195,7 @@ if __name__ == "__main__":
     print(f"game: {'loading ' + args.game_path if args.game_path else 'generating its tables'}...", flush=True)
     envs = run.make_env(make_env)
     writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
-    game = envs.env.game
-    agent_ids = envs.agents
+    game, agent_ids = envs.env.game, envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
     optimal_return, random_return = game_optimum(game), game.random_return()
     print(
@@ -216,6 +207,7 @@ if __name__ == "__main__":
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -238,9 +230,7 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(
-            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
-        )
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
@@ -269,10 +259,8 @@ if __name__ == "__main__":
             logprobs[step] = all_logprobs
 
             # TRY NOT TO MODIFY: execute the game and log data.
-            action_np = action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            )
+            agent_actions = dict(zip(agent_ids, action.cpu().numpy().T, strict=True))  # agent -> (num_envs,)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(agent_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
@@ -356,8 +344,7 @@ if __name__ == "__main__":
                 actor_optimizer.step()
                 critic_optimizer.step()
 
-        # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over the whole batch
-        with torch.no_grad():
+        with torch.no_grad():  # DPO: adapt each agent's betas to its KL(pi_old || pi_new) over the whole batch
             iteration_kl = categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
         for i in range(num_agents):
@@ -367,7 +354,6 @@ if __name__ == "__main__":
         check_finite("beta1", beta1, iteration, global_step)
         check_finite("beta2", beta2, iteration, global_step)
         beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
-
         # exact evaluation of the current joint policy, which this game allows
         true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
         if previous_true_return is not None:
@@ -393,23 +379,13 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"true_return={true_return:.2f} normalized_score={normalized_score:.3f} "
-                f"kl={iteration_kl.mean().item():.4f} beta1={beta1.mean().item():.3g}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents,
-                actor_optimizer=actor_optimizer,
-                critic_optimizer=critic_optimizer,
-                beta1=beta1,
-                beta2=beta2,
-                envs=envs,
-                next_obs=next_obs,
-                next_done=next_done,
-                previous_true_return=previous_true_return,
-                non_decreasing=non_decreasing,
-            )
+            monotonicity = dict(previous_true_return=previous_true_return, non_decreasing=non_decreasing)
+            run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done, **monotonicity)
 
     final_policy = policy_table(agents, game.num_states, num_agents, device)
     greedy_policy = np.eye(num_actions)[final_policy.argmax(-1)]

@@ -161,9 +161,7 @@ def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> to
 
 def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
-    pg_loss1 = -advantages * ratio
-    pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
-    return torch.max(pg_loss1, pg_loss2).mean(0)
+    return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
 if __name__ == "__main__":
@@ -186,6 +184,7 @@ if __name__ == "__main__":
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
@@ -205,9 +204,7 @@ if __name__ == "__main__":
     next_obs = to_tensor(next_obs_np)
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(
-            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
-        )
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
     start_step = global_step  # SPS counts this process's steps only
@@ -238,10 +235,8 @@ if __name__ == "__main__":
             logprobs[step] = all_logprobs
 
             # TRY NOT TO MODIFY: execute the game and log data.
-            action_np = action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            )
+            agent_actions = dict(zip(agent_ids, action.cpu().numpy().T, strict=True))  # agent -> (num_envs,)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(agent_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
@@ -353,19 +348,12 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"episodic_return={mean_return:.2f} success_rate={success_rate:.2f} "
-                f"approx_kl={approx_kl.item():.4f}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents,
-                actor_optimizer=actor_optimizer,
-                critic_optimizer=critic_optimizer,
-                envs=envs,
-                next_obs=next_obs,
-                next_done=next_done,
-            )
+            run.save(**stateful, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
     envs.close()

@@ -97,16 +97,8 @@ def check_args(args: Args) -> None:
 
 
 def make_env(args: Args) -> VectorEnv:
-    return VectorEnv(
-        stochastic_game.batched_env(
-            num_envs=args.num_envs,
-            game_path=args.game_path,
-            seed=args.game_seed,
-            num_states=args.num_states,
-            num_agents=args.num_agents,
-            num_actions=args.num_actions,
-        )
-    )
+    sizes = dict(num_states=args.num_states, num_agents=args.num_agents, num_actions=args.num_actions)  # if generated
+    return VectorEnv(stochastic_game.batched_env(args.num_envs, game_path=args.game_path, seed=args.game_seed, **sizes))
 
 
 class AgentLinear(nn.Module):
@@ -156,9 +148,7 @@ def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> to
 
 def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
-    pg_loss1 = -advantages * ratio
-    pg_loss2 = -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
-    return torch.max(pg_loss1, pg_loss2).mean(0)
+    return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
 def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch.device) -> np.ndarray:
@@ -180,8 +170,7 @@ if __name__ == "__main__":
     print(f"game: {'loading ' + args.game_path if args.game_path else 'generating its tables'}...", flush=True)
     envs = run.make_env(make_env)
     writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
-    game = envs.env.game
-    agent_ids = envs.agents
+    game, agent_ids = envs.env.game, envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
     optimal_return, random_return = game_optimum(game), game.random_return()
     print(
@@ -193,6 +182,7 @@ if __name__ == "__main__":
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
@@ -213,9 +203,7 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(
-            agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs
-        )
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
@@ -243,10 +231,8 @@ if __name__ == "__main__":
             logprobs[step] = all_logprobs
 
             # TRY NOT TO MODIFY: execute the game and log data.
-            action_np = action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            )
+            agent_actions = dict(zip(agent_ids, action.cpu().numpy().T, strict=True))  # agent -> (num_envs,)
+            next_obs_np, reward, terminations, truncations, infos = envs.step(agent_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
@@ -358,21 +344,13 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"true_return={true_return:.2f} normalized_score={normalized_score:.3f} "
-                f"approx_kl={approx_kl.item():.4f}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents,
-                actor_optimizer=actor_optimizer,
-                critic_optimizer=critic_optimizer,
-                envs=envs,
-                next_obs=next_obs,
-                next_done=next_done,
-                previous_true_return=previous_true_return,
-                non_decreasing=non_decreasing,
-            )
+            monotonicity = dict(previous_true_return=previous_true_return, non_decreasing=non_decreasing)
+            run.save(**stateful, next_obs=next_obs, next_done=next_done, **monotonicity)
 
     final_policy = policy_table(agents, game.num_states, num_agents, device)
     greedy_policy = np.eye(num_actions)[final_policy.argmax(-1)]
