@@ -22,30 +22,11 @@ TINY = {  # appended after the sweep's own arguments (the last value of an optio
     "ippo_mpe": ["--num-envs", "2", "--num-steps", "10", "--total-timesteps", "40", "--episode-length", "5"],
     "dpo_mamujoco": ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32", "--episode-length", "10"],
     "ippo_mamujoco": ["--num-envs", "2", "--num-steps", "16", "--total-timesteps", "32", "--episode-length", "10"],
-    "dpo_smac": [
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "10",
-        "--total-timesteps",
-        "20",
-        "--episode-limit",
-        "10",
-        "--eval-episodes",
-        "2",
-    ],
-    "ippo_smac": [
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "10",
-        "--total-timesteps",
-        "20",
-        "--episode-limit",
-        "10",
-        "--eval-episodes",
-        "2",
-    ],
+    # 3 copies: the SMAX shape of the other SMAC tests, so the compiled functions come from the session's JAX cache
+    "dpo_smac": ["--num-envs", "3", "--num-steps", "10", "--total-timesteps", "30", "--episode-limit", "10"]
+    + ["--eval-episodes", "3"],
+    "ippo_smac": ["--num-envs", "3", "--num-steps", "10", "--total-timesteps", "30", "--episode-limit", "10"]
+    + ["--eval-episodes", "3"],
 }
 
 
