@@ -12,6 +12,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 _JAX_CACHE = tempfile.mkdtemp(prefix="cleandpo-test-jax-cache-")
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _JAX_CACHE
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
@@ -20,3 +22,36 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 def pytest_sessionfinish(session, exitstatus) -> None:
     shutil.rmtree(_JAX_CACHE, ignore_errors=True)
+
+
+# End-to-end script runs that the fast tier (`pytest -m "not slow"`) leaves to the full suite, because a cheaper test
+# of the same module stays in the fast tier: the sweeps are still parsed and checked against their scripts' options,
+# each family keeps one resume-equality run (DPO), one fault per kind, and its argument, unit and checkpoint tests.
+# Marked here by test id rather than in each file so the fast tier's budget (5 minutes on 2 cores) is decided in one
+# place; `pytest -m slow --collect-only -q` lists everything the fast tier skips.
+FULL_SUITE_ONLY = (
+    "test_sweeps.py::test_sweep_command_runs_the_script[",
+    "test_stochastic_game_scripts.py::test_script_copied_out_runs_tracked_offline[",
+    "test_stochastic_game_scripts.py::test_resumed_run_matches_the_uninterrupted_one[ippo_stochastic_game]",
+    "test_stochastic_game_scripts.py::test_iql_resumed_run_matches_the_uninterrupted_one",
+    "test_stochastic_game_scripts.py::test_same_seed_gives_identical_scalars_and_other_seeds_differ",
+    "test_resume.py::test_mpe_resumed_run_matches_the_uninterrupted_one[ippo_mpe]",
+    "test_mamujoco_resume.py::test_resumed_run_matches_the_uninterrupted_one[ippo_mamujoco]",
+    "test_faults.py::test_a_nan_observation_stops_training_naming_agent_entry_and_step[dpo_smac]",
+    "test_faults.py::test_a_nan_observation_stops_training_naming_agent_entry_and_step[ippo_smac]",
+    "test_faults.py::test_a_nan_beta_stops_training_at_the_update_that_made_it[dpo_smac]",
+    "test_faults.py::test_the_last_good_checkpoint_survives_a_fault_and_resumes[ippo",
+    "test_faults.py::test_the_last_good_checkpoint_survives_a_fault_and_resumes[dpo_mamujoco]",
+    "test_mpe_scripts.py::test_copied_out_script_captures_video_saves_and_dpo_tracks_offline[dpo_mpe]",
+    "test_mpe_scripts.py::test_same_seed_gives_identical_scalars_and_other_seeds_differ",
+    "test_mamujoco_scripts.py::test_both_tasks_train_and_log_the_metrics[dpo_mamujoco-HalfCheetah]",
+    "test_mamujoco_scripts.py::test_both_tasks_train_and_log_the_metrics[ippo_mamujoco-HalfCheetah]",
+    "test_smac.py::test_spaces_shapes_dtypes[batch_8m",
+    "test_tools.py::test_evaluate_a_real_checkpoint[iql_stochastic_game]",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if any(pattern in item.nodeid for pattern in FULL_SUITE_ONLY):
+            item.add_marker(pytest.mark.slow)
