@@ -114,6 +114,13 @@ class MaMuJoCoEnv(ParallelEnv):
             )
         if isinstance(agent_obsk, bool) or not isinstance(agent_obsk, int | np.integer) or agent_obsk < 0:
             raise ValueError(f"agent_obsk must be an integer >= 0, got {agent_obsk!r}")
+        # every depth up to agent_obsk is a list built here (a huge value ran out of memory, issue 16); a path between
+        # two of the model's joints has at most len(joints) - 1 hops, so a larger depth would see nothing more
+        if agent_obsk > len(spec.joints) - 1:
+            raise ValueError(
+                f"agent_obsk must be an integer in [0, {len(spec.joints) - 1}] for {scenario} ({len(spec.joints)} "
+                f"joints: {len(spec.joints) - 1} hops reach as far as any path goes), got {agent_obsk!r}"
+            )
         if observation_mode not in OBSERVATION_MODES:
             raise ValueError(f"unknown observation_mode {observation_mode!r}; valid choices: {list(OBSERVATION_MODES)}")
         if render_mode is not None and render_mode not in RENDER_MODES:
@@ -416,8 +423,11 @@ class MaMuJoCoEnv(ParallelEnv):
                 f"the state's agents {state['agents']!r} are not agents of this env: {self.possible_agents}"
             )
         steps = state["elapsed_steps"]
-        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0:
-            raise ValueError(f"the state's elapsed_steps must be an integer >= 0, got {steps!r}")
+        limit = self.max_episode_steps  # a step count past the limit is no state this env can be in
+        beyond = limit is not None and isinstance(steps, int | np.integer) and steps > limit
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0 or beyond:
+            valid = ">= 0" if limit is None else f"in [0, {limit}] (the episode limit)"
+            raise ValueError(f"the state's elapsed_steps must be an integer {valid}, got {steps!r}")
         if not isinstance(state["mujoco"], dict) or not isinstance(state["kinematics"], dict):
             raise ValueError("the state's 'mujoco' and 'kinematics' entries must be dicts of arrays (from get_state())")
         model, data = self.gym_env.model, self.gym_env.data

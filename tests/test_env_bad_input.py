@@ -70,6 +70,12 @@ def mujoco_human_without_display(monkeypatch):
     mamujoco.parallel_env("Hopper", "3x1", 0, render_mode="human")
 
 
+def mujoco_set_state_past_the_limit():
+    env = mamujoco.parallel_env("Hopper", "3x1", 0, max_episode_steps=30)
+    env.reset(seed=0)
+    env.set_state({**env.get_state(), "elapsed_steps": 31})
+
+
 TRIGGERS = {
     "env-seed-negative": lambda tmp, mp: reset_game(seed=-1),
     "env-seed-float": lambda tmp, mp: reset_game(seed=1.5),
@@ -97,6 +103,8 @@ TRIGGERS = {
     "mpe-set-state": lambda tmp, mp: mpe_set_state_with_wrong_positions(),
     "mujoco-human-no-display": lambda tmp, mp: mujoco_human_without_display(mp),
     "mujoco-max-episode-steps": lambda tmp, mp: mamujoco.parallel_env("Hopper", "3x1", 0, max_episode_steps=0),
+    "mujoco-obsk-huge": lambda tmp, mp: mamujoco.parallel_env("Hopper", "3x1", 10**9),
+    "mujoco-set-state-steps": lambda tmp, mp: mujoco_set_state_past_the_limit(),
 }
 
 ERRORS = {"ValueError": ValueError, "RuntimeError": RuntimeError, "TypeError": TypeError}
@@ -140,6 +148,10 @@ def test_huge_batches_are_refused_before_any_large_allocation():
     ):
         with pytest.raises(ValueError, match="GiB"):
             make()
+    # MaMuJoCo built one list per observation depth: agent_obsk=10**9 took the fuzz test to 24 GB (issue 16)
+    for obsk in (10**9, 2**63):
+        with pytest.raises(ValueError, match=r"agent_obsk must be an integer in \[0, 2\] for Hopper"):
+            mamujoco.batched_env(2, "Hopper", "3x1", obsk)
     assert time.perf_counter() - start < 1.0
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000  # KiB: under 100 MB more
 

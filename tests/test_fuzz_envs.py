@@ -207,9 +207,8 @@ def test_constructors_build_a_working_env_or_refuse_clearly(family, data):
     # and MPE's arrays: one such draw drove this test to 24 GB), not a bad input; huge sizes that are bad inputs are
     # refused before any allocation, which tests/test_env_bad_input.py checks case by case
     assume(not isinstance(copies, int) or isinstance(copies, bool) or copies <= 8)
-    # MaMuJoCo with a huge integer elsewhere (obsk depth, episode limit) also reached many GB here: left to
-    # tests/test_env_bad_input.py until the allocation is found (issue 16)
-    assume(family != "mamujoco" or not any(type(v) is int and v > 8 for v in kwargs.values()))
+    # (MaMuJoCo's agent_obsk=10**9 also reached 24 GB here: one list per observation depth; it is refused now, and
+    # tests/test_env_bad_input.py checks that without building anything)
     try:
         env = make(**kwargs)
     except (ValueError, TypeError) as error:
@@ -249,11 +248,10 @@ def replaced(tree, path, value):
     return [replaced(item, rest, value) if i == head else item for i, item in enumerate(tree)]
 
 
+# The 24 GB of issue 16 were the constructor test's agent_obsk=10**9 (MaMuJoCo, same process), not set_state: 2,000
+# draws per family with huge integers under a 4 GB address-space limit raised no MemoryError; so they are drawn here too
 STATE_JUNK = st.one_of(
-    st.integers(-3, 8),
-    st.sampled_from([-(2**31), 0.5, 2.0, float("nan"), float("inf"), True, False, None]),
-    st.sampled_from(["", "x", "3x2", "simple_spread", "HalfCheetah", "obsk", "full_state"]),
-    st.just(np.zeros(2)),
+    JUNK,
     st.sampled_from([[], {}, [1, 2], {"a": 1}, np.full(3, np.nan), np.zeros((2, 2), np.int64), np.zeros(0)]),
 )
 
@@ -266,10 +264,6 @@ def stepped_env(family):
     return env
 
 
-@pytest.mark.skip(
-    reason="some draws drive the process to 24 GB and the OOM killer on the 2-core machine (seen 3 times on "
-    "2026-12-15, with and without the huge integers): skipped until the allocating field is found (issue 16)"
-)
 @pytest.mark.parametrize("family", list(CONSTRUCTORS))
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
