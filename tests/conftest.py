@@ -24,6 +24,29 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     shutil.rmtree(_JAX_CACHE, ignore_errors=True)
 
 
+# torch.compile (the MPE scripts' default) costs 20-60 s in every process that trains. Every script a test starts runs
+# eagerly, however it is started (run_script, or a test's or fixture's own subprocess.run/Popen: they inherit
+# os.environ), except in tests/test_compile.py, which compares the two paths. Set after collection, so that no module
+# imports torch._dynamo (which reads the variable once) while it is set; a test may still pass TORCH_COMPILE_DISABLE=0
+# in a subprocess's env, and a TORCH_COMPILE_DISABLE given by the user is left as it is.
+_COMPILE_TESTS = "test_compile.py"
+_EAGER_BY_DEFAULT = "TORCH_COMPILE_DISABLE" not in os.environ
+
+
+def pytest_collection_finish(session) -> None:
+    if not _EAGER_BY_DEFAULT:
+        return
+    if any(item.path.name == _COMPILE_TESTS for item in session.items):
+        import torch._dynamo.config  # noqa: F401  (read now, while unset: torch.compile stays on in this process)
+    os.environ["TORCH_COMPILE_DISABLE"] = "1"
+
+
+@pytest.fixture(autouse=True)
+def _compile_tests_compile(request, monkeypatch) -> None:
+    if _EAGER_BY_DEFAULT and request.node.path.name == _COMPILE_TESTS:
+        monkeypatch.delenv("TORCH_COMPILE_DISABLE", raising=False)
+
+
 # End-to-end script runs that the fast tier (`pytest -m "not slow"`) leaves to the full suite, because a cheaper test
 # of the same module stays in the fast tier: the sweeps are still parsed and checked against their scripts' options,
 # each family keeps one resume-equality run (DPO), one fault per kind, and its argument, unit and checkpoint tests.

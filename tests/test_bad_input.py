@@ -4,7 +4,11 @@ The table is the documentation; this test keeps it true. Each row's id maps to a
 column must appear in the error the trigger raises.
 """
 
+import contextlib
+import io
+import os
 import re
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +80,25 @@ def command_line(tmp: Path, script: str, *argv: str) -> None:
     raise ValueError(lines[0])
 
 
+def parsed(tmp: Path, script: str, *argv: str) -> None:
+    """`command_line` in process: `cleandpo.run.Run` parses and checks `argv` as the script's `__main__` does (without
+    a Python and torch start per row; each script keeps one row run as a subprocess, which proves the same path end
+    to end); its one-line stderr with exit status 2 becomes a ValueError."""
+    module = load_script(script)
+    stderr, handler, cwd = io.StringIO(), signal.getsignal(signal.SIGINT), os.getcwd()
+    os.chdir(tmp)
+    try:
+        with contextlib.redirect_stderr(stderr), pytest.raises(SystemExit) as exit_:
+            run.Run(module.Args, module.check_args, module.__file__, argv=list(argv))
+    finally:
+        os.chdir(cwd)
+        signal.signal(signal.SIGINT, handler)  # Run installs its Ctrl-C handler first
+    lines = stderr.getvalue().strip().splitlines()
+    assert exit_.value.code == 2 and len(lines) == 1, (exit_.value.code, stderr.getvalue()[-2000:])
+    assert not (tmp / "runs").exists(), "an argument error must leave no run folder"
+    raise ValueError(lines[0])
+
+
 def resumed(script: str, typed: dict, saved_changes: dict | None = None, removed: str | None = None):
     """`--resume` of a checkpoint holding the script's default args (changed, less one) with options `typed`."""
     module = load_script(script)
@@ -141,11 +164,12 @@ TRIGGERS = {
     "finished": lambda tmp: finished_step(),
     "checkpoint-script": lambda tmp: checkpoint_of(tmp, {"script": "ippo_mpe.py", "args": {}}),
     "checkpoint-corrupt": lambda tmp: checkpoint_of(tmp, b"PK\x03\x04 truncated"),
+    # one subprocess row per script (the user's path end to end), the other command-line rows in process
     "cli-parse": lambda tmp: command_line(tmp, "dpo_mpe", "--seed", "abc"),
     "cli-unknown": lambda tmp: command_line(tmp, "ippo_mpe", "--num-env", "4"),
     "cli-check": lambda tmp: command_line(tmp, "dpo_stochastic_game", "--num-envs", "0"),
-    "seed-range": lambda tmp: command_line(tmp, "dpo_mpe", "--seed", "-1"),
-    "num-actions": lambda tmp: command_line(tmp, "dpo_stochastic_game", "--num-actions", "1"),
+    "seed-range": lambda tmp: parsed(tmp, "dpo_mpe", "--seed", "-1"),
+    "num-actions": lambda tmp: parsed(tmp, "dpo_stochastic_game", "--num-actions", "1"),
     "game-path-unreadable": lambda tmp: unreadable_game_file(tmp),
     "resume-changed-option": lambda tmp: resumed("dpo_mpe", {"learning_rate": 0.01}, {"total_timesteps": 80}),
     "resume-budget": lambda tmp: resumed("dpo_mpe", {"total_timesteps": 20}),
