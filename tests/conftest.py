@@ -71,6 +71,20 @@ FULL_SUITE_ONLY = (
     "test_mamujoco_scripts.py::test_both_tasks_train_and_log_the_metrics[ippo_mamujoco-HalfCheetah]",
     "test_smac.py::test_spaces_shapes_dtypes[batch_8m",
     "test_tools.py::test_evaluate_a_real_checkpoint[iql_stochastic_game]",
+    # the same cases of `Run`'s argument errors as tests/test_bad_input.py's rows (message, exit 2, one line, no
+    # folder); the fast tier keeps this test's --env-id and --resume rows as dpo_mpe's end-to-end subprocess runs
+    "test_run.py::test_argument_errors_are_one_line_with_exit_status_2_before_any_folder[args0-names0]",
+    "test_run.py::test_argument_errors_are_one_line_with_exit_status_2_before_any_folder[args1-names1]",
+    "test_run.py::test_argument_errors_are_one_line_with_exit_status_2_before_any_folder[args2-names2]",
+    "test_run.py::test_argument_errors_are_one_line_with_exit_status_2_before_any_folder[args3-names3]",
+    # two background runs of one command: the exclusive mkdir stays in the fast tier, in process
+    # (test_two_runs_opened_in_the_same_second_get_two_folders)
+    "test_run.py::test_two_runs_started_together_keep_their_own_logs_and_checkpoints",
+    # cleandpo.run's checkpoint-on-fault is one mechanism: dpo_mpe's run of it stays in the fast tier, and the game's
+    # scripts keep their resume tests (test_stochastic_game_scripts.py)
+    "test_faults.py::test_the_last_good_checkpoint_survives_a_fault_and_resumes[dpo_stochastic_game]",
+    # as for MPE and the game: MaMuJoCo's resume-equality run (dpo_mamujoco) stays in the fast tier
+    "test_mamujoco_scripts.py::test_same_seed_gives_identical_scalars_and_other_seeds_differ",
 )
 
 

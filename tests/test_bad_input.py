@@ -164,7 +164,8 @@ TRIGGERS = {
     "finished": lambda tmp: finished_step(),
     "checkpoint-script": lambda tmp: checkpoint_of(tmp, {"script": "ippo_mpe.py", "args": {}}),
     "checkpoint-corrupt": lambda tmp: checkpoint_of(tmp, b"PK\x03\x04 truncated"),
-    # one subprocess row per script (the user's path end to end), the other command-line rows in process
+    # one subprocess row per script (the user's path end to end; tyro's parse errors need one: in process, tyro fails
+    # to show the source of an Args loaded from a file), the others in process
     "cli-parse": lambda tmp: command_line(tmp, "dpo_mpe", "--seed", "abc"),
     "cli-unknown": lambda tmp: command_line(tmp, "ippo_mpe", "--num-env", "4"),
     "cli-check": lambda tmp: command_line(tmp, "dpo_stochastic_game", "--num-envs", "0"),
