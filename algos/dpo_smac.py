@@ -279,8 +279,8 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 

@@ -246,8 +246,8 @@ if __name__ == "__main__":
     agents = Agents(obs_sizes, action_sizes, args.hidden_size).to(device)
     actor_params = list(agents.actor_mean.parameters()) + [agents.actor_logstd]
     critic_params = list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     obs_rms = RunningMeanStd(shape=(num_agents, obs_size))  # per agent; observations are normalised once, here
     return_rms = RunningMeanStd(shape=())  # of the discounted return, whose std scales the rewards
     discounted_return = np.zeros(args.num_envs)

@@ -254,8 +254,8 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5)
+    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)

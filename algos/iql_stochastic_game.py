@@ -189,7 +189,7 @@ if __name__ == "__main__":
     )
 
     q_network = QNetworks(num_agents, obs_size, num_actions, args.hidden_size).to(device)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate)
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
     target_network = QNetworks(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     target_network.load_state_dict(q_network.state_dict())
     q_params = list(q_network.parameters())

@@ -117,43 +117,19 @@ def make_update(
     bfloat16: bool = False,
 ) -> Callable[..., None]:
     """`update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)`: the update loop of the script `module`
-    (dpo_mpe or ippo_mpe, as imported by `_load`), written out as the scripts write it; `betas` is DPO's [beta1, beta2],
-    adapted in place, and ignored for IPPO. Keep it in step with the scripts' update loop if you change it.
+    (dpo_mpe or ippo_mpe, as imported by `_load`) around its own minibatch loss function; `betas` is DPO's
+    [beta1, beta2], adapted in place, and ignored for IPPO. Keep the loop in step with the scripts' if you change it.
 
-    `compiled` runs each minibatch's forward pass and losses, and the gradient clipping and Adam step, through
-    `torch.compile`; `bfloat16` runs the forward pass and losses under bfloat16 autocast. Both are what
-    benchmarks/mpe_update.py measures; the scripts do neither."""
+    `compiled` runs the minibatch loss through `torch.compile`, as the scripts do by default (`--no-compile`: not),
+    and the gradient clipping and Adam step too, which the scripts do not; `bfloat16` runs the forward pass and
+    losses under bfloat16 autocast, which the scripts do not either. benchmarks/mpe_update.py measures them all."""
     dpo = hasattr(module, "dpo_policy_loss")
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
 
-    def minibatch_loss(
-        mb_obs: Tensor,
-        mb_old_logprobs: Tensor,
-        mb_actions: Tensor,
-        mb_advantages: Tensor,
-        mb_returns: Tensor,
-        betas: list[Tensor],
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        new_logprobs = agents.get_logprobs(mb_obs)
-        newvalue = agents.get_value(mb_obs)
-        logratio = (new_logprobs.gather(-1, mb_actions) - mb_old_logprobs.gather(-1, mb_actions)).squeeze(-1)
-        ratio = logratio.exp()
-        entropy = -(new_logprobs.exp() * new_logprobs).sum(-1)
-        with torch.no_grad():
-            approx_kl = ((ratio - 1) - logratio).mean()
-            clipfrac = None if dpo else ((ratio - 1.0).abs() > args.clip_coef).float().mean()
-            if not dpo:
-                _mb_kl = module.categorical_kl(mb_old_logprobs, new_logprobs).mean(0)
-        if args.norm_adv:
-            mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
-        if dpo:
-            kl = module.categorical_kl(mb_old_logprobs, new_logprobs)
-            pg_loss, _mb_kl = module.dpo_policy_loss(ratio, mb_advantages, kl, *betas)
-        else:
-            pg_loss = module.ppo_policy_loss(ratio, mb_advantages, args.clip_coef)
-        v_loss = 0.5 * ((newvalue - mb_returns) ** 2).mean(0)
-        loss = (pg_loss - args.ent_coef * entropy.mean(0)).sum() + v_loss.sum()
-        return loss, approx_kl, clipfrac
+    loss_fn = module.dpo_minibatch_loss if dpo else module.ippo_minibatch_loss  # the script's own
+
+    def minibatch_loss(*inputs: Tensor, betas: list[Tensor]) -> tuple[Tensor, ...]:
+        return loss_fn(agents, args, *inputs, *betas)
 
     def clip_and_step() -> tuple[Tensor, Tensor]:
         norms = (
@@ -184,16 +160,16 @@ def make_update(
             for start in range(0, batch_size, minibatch_size):
                 mb_inds = b_inds[start : start + minibatch_size]
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bfloat16):
-                    loss, _approx_kl, clipfrac = minibatch_loss(
+                    loss, *logged = minibatch_loss(
                         b_obs[mb_inds],
                         b_logprobs[mb_inds],
-                        b_actions[mb_inds].unsqueeze(-1),
+                        b_actions[mb_inds],
                         b_advantages[mb_inds],
                         b_returns[mb_inds],
-                        betas,
+                        betas=betas,
                     )
                 if not dpo:
-                    clipfracs.append(clipfrac.item())
+                    clipfracs.append(logged[-1].item())
                 module.check_finite("loss", loss, 0, 0)
                 actor_optimizer.zero_grad()
                 critic_optimizer.zero_grad()
@@ -220,8 +196,8 @@ def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool =
     num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
     batch_size = args.num_envs * args.num_steps
     agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
-    actor_optimizer = torch.optim.Adam(agents.actor.parameters(), lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(agents.critic.parameters(), lr=args.learning_rate, eps=1e-5)
+    actor_optimizer = torch.optim.Adam(agents.actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    critic_optimizer = torch.optim.Adam(agents.critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     b_obs = torch.randn(batch_size, num_agents, obs_size)
     with torch.no_grad():
         b_logprobs = agents.get_logprobs(b_obs)

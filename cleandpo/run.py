@@ -47,6 +47,7 @@ the RNG states and the sha256 of every input file named in ``files``. ``--resume
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import hashlib
 import io
@@ -74,6 +75,7 @@ RESUME_MAY_CHANGE = (
     "save_interval",
     "log_interval",
     "torch_threads",
+    "compile",
     "track",
     "wandb_project_name",
     "wandb_entity",
@@ -417,6 +419,26 @@ def check_finite(
             )
 
 
+def keep_freed_memory() -> bool:
+    """Ask glibc's malloc to keep freed memory for reuse rather than hand it back to the kernel; True if it could.
+
+    An update allocates dozens of megabyte-sized activations and gradients and frees them again. With glibc's defaults
+    each comes from fresh pages, and every page is a fault on first touch: about 15,000 faults per MPE update, 7% of
+    its time on this project's 2-core machine (`benchmarks/throughput.py`). Results do not change. Outside glibc (macOS,
+    musl) nothing happens.
+    """
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3  # from glibc's malloc.h
+    ok = mallopt(m_mmap_threshold, 32 << 20)  # blocks up to 32 MiB come from the heap, glibc's largest setting
+    ok &= mallopt(m_trim_threshold, 512 << 20)  # the heap keeps up to 512 MiB free before it shrinks
+    ok &= mallopt(m_top_pad, 64 << 20)  # and grows 64 MiB at a time
+    return bool(ok)
+
+
 def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> torch.Tensor:
     """`nn.utils.clip_grad_norm_` applied to each agent's slice (leading axis) on its own; returns the norms before."""
     norms = torch.stack([p.grad.flatten(1).pow(2).sum(1) for p in params]).sum(0).sqrt()
@@ -550,6 +572,7 @@ class Run:
         torch.manual_seed(args.seed)
         torch.backends.cudnn.deterministic = args.torch_deterministic
         torch.set_num_threads(args.torch_threads)
+        keep_freed_memory()
         self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     def make_env(self, factory: Callable[[Any], A]) -> A:

@@ -179,8 +179,9 @@ class StochasticGame:
         reward, transition = self.flat_reward.astype(np.float64), self.flat_transition
         value = np.zeros(self.num_states)
         policy = np.zeros((self.horizon, self.num_states), dtype=np.int64)
+        rows = transition.reshape(-1, self.num_states)  # one 2-D product: BLAS (numpy loops a stacked one in C)
         for t in reversed(range(self.horizon)):
-            q = reward + transition @ value.astype(transition.dtype)
+            q = reward + (rows @ value.astype(transition.dtype)).reshape(reward.shape)
             policy[t] = q.argmax(axis=1)
             value = q.max(axis=1)
         return float(value[0]), policy
@@ -221,8 +222,8 @@ class StochasticGame:
         """R_pi(s) and P_pi(s, s') under joint-action probabilities ``(S, J)``."""
         transition = self.flat_transition
         expected_reward = (joint * self.flat_reward).sum(axis=1)
-        weights = joint.astype(transition.dtype)[:, None, :]
-        expected_transition = np.matmul(weights, transition)[:, 0, :].astype(np.float64)
+        # einsum streams the table once; numpy's matmul of S row vectors by S matrices runs 14x slower here
+        expected_transition = np.einsum("sj,sjt->st", joint.astype(transition.dtype), transition).astype(np.float64)
         return expected_reward, expected_transition
 
 

@@ -122,8 +122,10 @@ def test_batched_agents_train_exactly_like_separate_modules_with_separate_adams(
     advantages = torch.randn(batch, num_agents) * scale[..., 0]
     returns = torch.randn(batch, num_agents) * 10 * scale[..., 0]
     beta1, beta2 = torch.tensor([0.01, 0.1, 1.0]), torch.tensor([0.02, 0.2, 2.0])
-    with torch.no_grad():
-        old_logprobs = agents.get_logprobs(obs)
+    with torch.no_grad():  # the rollout's policy a little away from the start: at KL = 0 exactly, sqrt(KL + 1e-12)
+        # multiplies the KL gradient's rounding noise by 5e5 and Adam turns that into full steps, which differ by CPU
+        noise = 0.3 * torch.randn(batch, num_agents, num_actions)
+        old_logprobs = torch.log_softmax(agents.get_logprobs(obs) + noise, -1)
     max_grad_norm = 0.5
 
     for _ in range(5):

@@ -43,10 +43,8 @@ def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     (log_dir,) = (run_dir / "runs").iterdir()
     accumulator = EventAccumulator(str(log_dir), size_guidance={"scalars": 0})
     accumulator.Reload()
-    skip = {"charts/SPS", "perf/rollout_seconds", "perf/update_seconds"}  # wall-clock figures
-    return {
-        t: [(e.step, e.value) for e in accumulator.Scalars(t)] for t in accumulator.Tags()["scalars"] if t not in skip
-    }
+    tags = [t for t in accumulator.Tags()["scalars"] if t != "charts/SPS" and not t.startswith("perf/")]  # wall-clock
+    return {t: [(e.step, e.value) for e in accumulator.Scalars(t)] for t in tags}
 
 
 @pytest.mark.parametrize("script", ["dpo_mpe", "ippo_mpe"])

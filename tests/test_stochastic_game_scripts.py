@@ -41,8 +41,17 @@ COMMON_TAGS = {
     "charts/episodic_return",
     "charts/episodic_length",
 }
+
+
+def wall_clock(tag: str) -> bool:
+    """Figures of elapsed time, which no two runs share."""
+    return tag == "charts/SPS" or tag.startswith("perf/")
+
+
+PERF_TAGS = {"perf/rollout_seconds", "perf/update_seconds", "perf/eval_seconds"}  # seconds per iteration
 EXPECTED_TAGS = {
     "dpo_stochastic_game": COMMON_TAGS
+    | PERF_TAGS
     | {
         "losses/value_loss",
         "losses/policy_loss",
@@ -56,6 +65,7 @@ EXPECTED_TAGS = {
         "dpo/beta2/agent_1",
     },
     "ippo_stochastic_game": COMMON_TAGS
+    | PERF_TAGS
     | {"losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac"},
     "iql_stochastic_game": COMMON_TAGS | {"losses/td_loss", "losses/q_values", "charts/epsilon"},
 }
@@ -92,7 +102,7 @@ def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tmp_path):
         (tmp_path / name).mkdir()
         result = run_script("dpo_stochastic_game", [*args, "--seed", seed], tmp_path / name)
         assert result.returncode == 0, result.stderr[-3000:]
-        logs.append({tag: values for tag, values in scalars(tmp_path / name).items() if tag != "charts/SPS"})
+        logs.append({tag: values for tag, values in scalars(tmp_path / name).items() if not wall_clock(tag)})
     assert logs[0] == logs[1]
     assert logs[0]["charts/true_return"] != logs[2]["charts/true_return"]
 
@@ -157,8 +167,7 @@ def test_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
     result = run_script(script, ["--resume", str(checkpoint), "--total-timesteps", "200"], split)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "resumed" in result.stdout and "at iteration 6, global_step 120" in result.stdout
-    expected = {tag: values for tag, values in scalars(whole).items() if tag != "charts/SPS"}
-    got = {tag: values for tag, values in scalars(split).items() if tag != "charts/SPS"}
+    expected, got = ({t: v for t, v in scalars(run).items() if not wall_clock(t)} for run in (whole, split))
     assert got == expected
     assert torch.load(checkpoint, weights_only=False)["global_step"] == 200
 
@@ -247,8 +256,7 @@ def test_iql_resumed_run_matches_the_uninterrupted_one(tmp_path):
     result = run_script("iql_stochastic_game", ["--resume", str(checkpoint), "--total-timesteps", "200"], split)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "resumed" in result.stdout and "at global_step 120" in result.stdout
-    expected = {tag: values for tag, values in scalars(whole).items() if tag != "charts/SPS"}
-    got = {tag: values for tag, values in scalars(split).items() if tag != "charts/SPS"}
+    expected, got = ({t: v for t, v in scalars(run).items() if not wall_clock(t)} for run in (whole, split))
     assert got == expected and len(expected["losses/td_loss"]) == 10
     assert torch.load(checkpoint, weights_only=False)["global_step"] == 200
 
