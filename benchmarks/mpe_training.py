@@ -17,12 +17,9 @@ scripts write them, DPO's and IPPO's updates interleaved one after the other man
 the scripts' update loop if you change it.
 
 `--also ARGS` times one more dpo_mpe.py configuration alone in every round (e.g. `--update-epochs 4`), to show how
-much of the default's time the paper's 15 epochs of 128-wide networks take. `--malloc-tuned` times dpo_mpe.py once
-more in every round, right before or after its plain run, with glibc told to keep freed memory (`MALLOC_TUNED`: the
-update's large activation buffers are then reused instead of page-faulted back every epoch; see the README).
+much of the default's time the paper's 15 epochs of 128-wide networks take.
 
     python benchmarks/mpe_training.py [--total-timesteps 24000] [--rounds 3] [--update-repeats 20] [--also ARGS]
-                                      [--malloc-tuned]
 """
 
 from __future__ import annotations
@@ -47,8 +44,6 @@ from torch import Tensor
 
 ALGOS = Path(__file__).resolve().parents[1] / "algos"
 SCRIPTS = ("dpo_mpe", "ippo_mpe")
-# glibc: serve allocations below 64 MiB from the heap and keep up to 256 MiB of freed heap instead of returning it
-MALLOC_TUNED = {"MALLOC_MMAP_THRESHOLD_": "67108864", "MALLOC_TRIM_THRESHOLD_": "268435456"}
 
 
 def run(
@@ -61,7 +56,7 @@ def run(
 ) -> dict[str, dict[str, float]]:
     """Run `scripts` at the same time; per script its final SPS and median update and rollout seconds per iteration.
 
-    `environment` adds variables to the scripts' environment (e.g. `MALLOC_TUNED`)."""
+    `environment` adds variables to the scripts' environment."""
     with tempfile.TemporaryDirectory() as scratch:
         processes = {}
         for script in scripts:
@@ -248,7 +243,6 @@ def main() -> None:
     parser.add_argument("--env-id", default="simple_spread", help="the MPE task")
     parser.add_argument("--update-repeats", type=int, default=20, help="interleaved in-process updates of each")
     parser.add_argument("--also", help="arguments of a non-default dpo_mpe.py configuration also timed alone")
-    parser.add_argument("--malloc-tuned", action="store_true", help="also time dpo_mpe.py with MALLOC_TUNED set")
     args = parser.parse_args()
     if args.total_timesteps < 1 or args.rounds < 1 or args.update_repeats < 1:
         parser.error(
@@ -257,16 +251,12 @@ def main() -> None:
         )
 
     alone: dict[str, list[dict[str, float]]] = {script: [] for script in SCRIPTS}
-    ratios, loads, also, tuned = [], [], [], []
+    ratios, loads, also = [], [], []
     for round_index in range(args.rounds):
         seed = round_index + 1
         for script in SCRIPTS if round_index % 2 == 0 else SCRIPTS[::-1]:
-            if args.malloc_tuned and script == "dpo_mpe" and round_index % 2 == 1:  # tuned before plain
-                tuned.append(run((script,), args.total_timesteps, args.env_id, seed, environment=MALLOC_TUNED)[script])
             alone[script].append(run((script,), args.total_timesteps, args.env_id, seed)[script])
             loads.append(os.getloadavg()[0])
-            if args.malloc_tuned and script == "dpo_mpe" and round_index % 2 == 0:  # tuned after plain
-                tuned.append(run((script,), args.total_timesteps, args.env_id, seed, environment=MALLOC_TUNED)[script])
         if args.also:
             also.append(run(("dpo_mpe",), args.total_timesteps, args.env_id, seed, shlex.split(args.also))["dpo_mpe"])
         together = run(SCRIPTS, args.total_timesteps, args.env_id, seed)
@@ -294,14 +284,6 @@ def main() -> None:
             f"{'dpo_mpe, --also':<16}{np.median([r['sps'] for r in also]):>15,.0f}"
             f"{np.median([r['update'] for r in also]):>15.3f}{np.median([r['rollout'] for r in also]):>16.3f}"
             f"  ({args.also})"
-        )
-    if args.malloc_tuned:
-        gains = [t["sps"] / a["sps"] for t, a in zip(tuned, alone["dpo_mpe"], strict=True)]
-        print(
-            f"{'dpo_mpe, tuned':<16}{np.median([r['sps'] for r in tuned]):>15,.0f}"
-            f"{np.median([r['update'] for r in tuned]):>15.3f}{np.median([r['rollout'] for r in tuned]):>16.3f}"
-            f"  (MALLOC_TUNED; steps/s over the plain run next to it: median {np.median(gains):.3f}, each round "
-            f"{', '.join(f'{g:.3f}' for g in gains)})"
         )
     print(
         f"DPO / IPPO update time per iteration, run side by side: {np.median(ratios):.3f} "

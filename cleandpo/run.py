@@ -55,6 +55,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import sys
 import time
@@ -154,8 +155,19 @@ def check_experiment_args(args: ExperimentArgs) -> None:
     if not 0 <= args.seed <= SEED_MAX:
         raise ValueError(f"--seed must be in [0, 2**32 - 1] (numpy's seed range), got {args.seed}")
     require(args, ">= 1", "torch_threads", "save_interval")
+    if getattr(args, "compile", False) and not (args.cuda and torch.cuda.is_available()) and not cpp_compiler():
+        raise ValueError(
+            "--compile (the default) needs a C++ compiler for torch.compile on CPU and none is on PATH "
+            "($CXX, g++, clang++ or c++); install one, or pass --no-compile to run eagerly"
+        )
     if hasattr(args, "log_interval"):
         require(args, ">= 1", "log_interval")
+
+
+def cpp_compiler() -> str | None:
+    """The C++ compiler torch.compile's CPU backend would find, or None."""
+    candidates = [os.environ.get("CXX"), "g++", "clang++", "c++"]
+    return next((path for name in candidates if name and (path := shutil.which(name))), None)
 
 
 def typed_options(argv: list[str], fields: Iterable[str]) -> set[str]:

@@ -80,3 +80,12 @@ def test_compiled_run_follows_the_eager_curve(script, tmp_path):
         compiled_steps, compiled_values = zip(*compiled[tag], strict=True)
         assert compiled_steps == steps, tag
         np.testing.assert_allclose(compiled_values, values, rtol=1e-3, atol=1e-5, err_msg=tag)
+
+
+def test_compile_without_a_cpp_compiler_is_an_argument_error(tmp_path):
+    """torch.compile on CPU builds C++; without a compiler the run stops before any work, naming --no-compile."""
+    no_compiler = {"PATH": str(tmp_path), "CXX": ""}
+    result = run_script("dpo_mpe", ["--total-timesteps", "800"], tmp_path, env=no_compiler)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "--compile (the default) needs a C++ compiler" in result.stderr and "--no-compile" in result.stderr
+    assert not (tmp_path / "runs").exists()
