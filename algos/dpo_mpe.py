@@ -192,7 +192,7 @@ def adapt_betas(
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
-def dpo_minibatch_loss(
+def minibatch_loss(
     agents: Agents,
     args: Args,
     obs: torch.Tensor,
@@ -252,7 +252,7 @@ if __name__ == "__main__":
     # fused: one kernel for all of a step's arithmetic (Adam's default issues a dozen passes over the parameters)
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    minibatch_loss = torch.compile(dpo_minibatch_loss) if args.compile else dpo_minibatch_loss
+    compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
     stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
@@ -362,7 +362,7 @@ if __name__ == "__main__":
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
             for start in range(0, args.batch_size, args.minibatch_size):
                 mb_inds = b_inds[start : start + args.minibatch_size]
-                loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl = minibatch_loss(
+                loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl = compute_loss(
                     agents, args, b_obs[mb_inds], b_logprobs[mb_inds], b_actions[mb_inds], b_advantages[mb_inds],
                     b_returns[mb_inds], beta1, beta2
                 )  # fmt: skip

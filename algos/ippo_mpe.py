@@ -167,7 +167,7 @@ def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: fl
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
-def ippo_minibatch_loss(
+def minibatch_loss(
     agents: Agents,
     args: Args,
     obs: torch.Tensor,
@@ -226,7 +226,7 @@ if __name__ == "__main__":
     # fused: one kernel for all of a step's arithmetic (Adam's default issues a dozen passes over the parameters)
     actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
     critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    minibatch_loss = torch.compile(ippo_minibatch_loss) if args.compile else ippo_minibatch_loss
+    compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
     stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
@@ -334,7 +334,7 @@ if __name__ == "__main__":
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
             for start in range(0, args.batch_size, args.minibatch_size):
                 mb_inds = b_inds[start : start + args.minibatch_size]
-                loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl, clipfrac = minibatch_loss(
+                loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl, clipfrac = compute_loss(
                     agents, args, b_obs[mb_inds], b_logprobs[mb_inds], b_actions[mb_inds], b_advantages[mb_inds],
                     b_returns[mb_inds]
                 )  # fmt: skip

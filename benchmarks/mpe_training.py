@@ -121,7 +121,7 @@ def make_update(
     dpo = hasattr(module, "dpo_policy_loss")
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
 
-    loss_fn = module.dpo_minibatch_loss if dpo else module.ippo_minibatch_loss  # the script's own
+    loss_fn = module.minibatch_loss  # the script's own
 
     def minibatch_loss(*inputs: Tensor, betas: list[Tensor]) -> tuple[Tensor, ...]:
         return loss_fn(agents, args, *inputs, *betas)

@@ -9,7 +9,9 @@ From its final checkpoint it counts the update's arithmetic: every weight tensor
 is one multiply-add per input and sample forward; forward and backward are about 3x the forward; times the update
 epochs (`update FLOP/step`, elementwise work left out). Right after each run it measures this machine's fp32 rate of
 batched matrix products at the update's hidden-layer shape, (N, minibatch, hidden) x (N, hidden, hidden). Then
-`limit` = rate / FLOP per step is the steps/s the update's products alone would allow, and `of limit` = steps/s / limit.
+`limit` = rate / FLOP per step is the steps/s the update's products alone would allow, and `of limit` = steps/s / limit,
+with the rate the median of all measured at that shape in the run (one second of products is noisy on a shared
+machine; the range is printed below the table).
 With `--repeats R` every configuration runs R times, interleaved, and the medians are printed.
 
     python benchmarks/throughput.py                       # all families
@@ -151,15 +153,25 @@ def main() -> None:
 
     print(f"{'configuration':<44}{'steps/s':>9}{'rollout s':>10}{'update s':>9}{'MFLOP/step':>11}"
           f"{'GFLOP/s':>8}{'limit':>8}{'of limit':>9}")  # fmt: skip
+    rates: dict[tuple, list[float]] = {}  # every rate measured at a shape, whichever configuration it followed
+    for runs in results.values():
+        for r in runs:
+            rates.setdefault((r["agents"], r["minibatch"], r["hidden"]), []).append(r["GFLOP/s"])
     for (prefix, config), runs in results.items():
         if not runs:
             continue
         median = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
+        median["GFLOP/s"] = float(np.median(rates[median["agents"], median["minibatch"], median["hidden"]]))
         limit = median["GFLOP/s"] * 1e9 / median["flop/step"]
         print(
             f"{prefix + label(config):<44}{median['steps/s']:>9,.0f}{median['perf/rollout_seconds']:>10.3f}"
             f"{median['perf/update_seconds']:>9.3f}{median['flop/step'] / 1e6:>11.1f}{median['GFLOP/s']:>8.0f}"
             f"{limit:>8,.0f}{median['steps/s'] / limit:>9.0%}"
+        )
+    for (agents, minibatch, hidden), measured in rates.items():
+        print(
+            f"matrix products ({int(agents)}, {int(minibatch)}, {int(hidden)}) x ({int(agents)}, {int(hidden)}, "
+            f"{int(hidden)}): {min(measured):.0f} to {max(measured):.0f} GFLOP/s over {len(measured)} measurements"
         )
 
 

@@ -58,6 +58,7 @@ import re
 import shutil
 import signal
 import sys
+import sysconfig
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -155,19 +156,23 @@ def check_experiment_args(args: ExperimentArgs) -> None:
     if not 0 <= args.seed <= SEED_MAX:
         raise ValueError(f"--seed must be in [0, 2**32 - 1] (numpy's seed range), got {args.seed}")
     require(args, ">= 1", "torch_threads", "save_interval")
-    if getattr(args, "compile", False) and not (args.cuda and torch.cuda.is_available()) and not cpp_compiler():
-        raise ValueError(
-            "--compile (the default) needs a C++ compiler for torch.compile on CPU and none is on PATH "
-            "($CXX, g++, clang++ or c++); install one, or pass --no-compile to run eagerly"
-        )
+    if getattr(args, "compile", False) and not (args.cuda and torch.cuda.is_available()):
+        missing = missing_cpu_toolchain()
+        if missing:
+            raise ValueError(f"--compile (the default) builds C++ on CPU and {missing}: install it, or --no-compile")
     if hasattr(args, "log_interval"):
         require(args, ">= 1", "log_interval")
 
 
-def cpp_compiler() -> str | None:
-    """The C++ compiler torch.compile's CPU backend would find, or None."""
+def missing_cpu_toolchain() -> str | None:
+    """What torch.compile's CPU backend needs and does not find here (a C++ compiler, Python's headers), or None."""
     candidates = [os.environ.get("CXX"), "g++", "clang++", "c++"]
-    return next((path for name in candidates if name and (path := shutil.which(name))), None)
+    if not any(name and shutil.which(name) for name in candidates):
+        return "no C++ compiler is on PATH ($CXX, g++, clang++ or c++)"
+    headers = sysconfig.get_paths()["include"]
+    if not os.path.isfile(os.path.join(headers, "Python.h")):
+        return f"Python's headers are missing ({headers}/Python.h; e.g. the python3-dev package)"
+    return None
 
 
 def typed_options(argv: list[str], fields: Iterable[str]) -> set[str]:

@@ -33,7 +33,7 @@ def minibatch(module, seed: int = 0):
     actions = torch.distributions.Categorical(logits=old_logprobs).sample()
     advantages, returns = torch.randn(batch, num_agents), torch.randn(batch, num_agents)
     inputs = [obs, old_logprobs, actions, advantages, returns]
-    if hasattr(module, "dpo_minibatch_loss"):
+    if hasattr(module, "dpo_policy_loss"):
         inputs += [torch.tensor([0.5, 0.01, 2.0]), torch.tensor([0.1, 1.0, 0.01])]  # beta1, beta2 per agent
     return agents, args, inputs
 
@@ -43,7 +43,7 @@ def test_compiled_loss_and_gradients_match_eager(script):
     if os.environ.get("TORCH_COMPILE_DISABLE") == "1":
         pytest.skip("TORCH_COMPILE_DISABLE=1 turns torch.compile off in this process")
     module = load_script(script)
-    loss_fn = module.dpo_minibatch_loss if script.startswith("dpo") else module.ippo_minibatch_loss
+    loss_fn = module.minibatch_loss
     agents, args, inputs = minibatch(module)
     results = {}
     for name, fn in (("eager", loss_fn), ("compiled", torch.compile(loss_fn))):
@@ -87,5 +87,6 @@ def test_compile_without_a_cpp_compiler_is_an_argument_error(tmp_path):
     no_compiler = {"PATH": str(tmp_path), "CXX": ""}
     result = run_script("dpo_mpe", ["--total-timesteps", "800"], tmp_path, env=no_compiler)
     assert result.returncode == 2, result.stderr[-2000:]
-    assert "--compile (the default) needs a C++ compiler" in result.stderr and "--no-compile" in result.stderr
+    assert "--compile (the default) builds C++ on CPU and no C++ compiler is on PATH" in result.stderr
+    assert "--no-compile" in result.stderr
     assert not (tmp_path / "runs").exists()
