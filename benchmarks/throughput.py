@@ -27,12 +27,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from mpe_update import matmul_gflops
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 REPO = Path(__file__).resolve().parents[1]
@@ -102,19 +102,6 @@ def update_arithmetic(checkpoint: dict) -> dict[str, float]:
     }
 
 
-def matmul_gflops(batch: int, m: int, k: int, n: int, seconds: float = 1.0) -> float:
-    """GFLOP/s of `torch.bmm` (batch, m, k) x (batch, k, n) in fp32 on one thread, over about `seconds`."""
-    torch.set_num_threads(1)
-    a, b = torch.randn(batch, m, k), torch.randn(batch, k, n)
-    for _ in range(3):
-        torch.bmm(a, b)
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds:
-        torch.bmm(a, b)
-        calls += 1
-    return 2 * batch * m * k * n * calls / elapsed / 1e9
-
-
 def cache_dir() -> str:
     """The game scripts' cache of exact optima, shared by every run of this benchmark."""
     return os.environ.get("CLEANDPO_CACHE_DIR") or os.path.join(tempfile.gettempdir(), "cleandpo-benchmark-cache")
@@ -132,6 +119,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="runs of every configuration, interleaved")
     parser.add_argument("--before", type=Path, help="another checkout whose scripts run the same configurations")
     args = parser.parse_args()
+    torch.set_num_threads(1)  # the products' rate on one thread, as the scripts run
     bad = sorted(set(args.families) - set(families))
     if bad:
         parser.error(f"--families {' '.join(bad)}: not a family; valid: {', '.join(families)}")
@@ -148,7 +136,7 @@ def main() -> None:
             print(f"running {prefix}{label(config)} ({repeat + 1}/{args.repeats})...", file=sys.stderr, flush=True)
             figures = run_config(config, repo)
             shape = (figures["agents"], figures["minibatch"], figures["hidden"])
-            figures["GFLOP/s"] = matmul_gflops(shape[0], shape[1], shape[2], shape[2])  # right after, same load
+            figures["GFLOP/s"] = matmul_gflops(shape[0], shape[1], shape[2], shape[2], 1.0)  # right after, same load
             results[prefix, config].append(figures)
 
     print(f"{'configuration':<44}{'steps/s':>9}{'rollout s':>10}{'update s':>9}{'MFLOP/step':>11}"
