@@ -5,9 +5,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn as nn
+from torch import Tensor
 
 from cleandpo.envs import mpe
-from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 BETA_MIN, BETA_MAX, KL_EPS = 1e-6, 1e6, 1e-12  # betas kept finite; sqrt(D + KL_EPS): d sqrt(D)/dD is infinite at 0
@@ -24,8 +25,7 @@ class Args(ExperimentArgs):
     log_interval: int = 10
     """print a progress line every this many iterations"""
     compile: bool = True
-    """run each minibatch's loss (forward and backward) through `torch.compile`: 1.2x to 1.3x faster updates after
-    20-60 s of compiling once per process; `--no-compile` runs the same code eagerly (same results, to rounding)"""
+    """fuse each minibatch's loss and its backward with `torch.compile` (after 20-60 s); `--no-compile` runs eagerly"""
 
     # Task
     env_id: str = "simple_spread"
@@ -94,17 +94,14 @@ def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm", "success_threshold")
     require(args, "> 1", "delta", "omega")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size", "num_agents")
-    require(args, ">= 1", "episode_length", "video_interval")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    require(args, ">= 1", "hidden_size", "num_agents", "episode_length", "video_interval")
+    require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef", "collision_penalty")
     require(args, "> 0", "vision")  # None: the task's default
     if args.env_id not in mpe.TASKS:
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: {', '.join(mpe.TASKS)}")
     if args.env_id == "line_control" and args.num_agents < 2:
         raise ValueError(f"--num-agents must be >= 2 for line_control, got {args.num_agents}")
-    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -132,7 +129,7 @@ class AgentLinear(nn.Module):
         for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -158,51 +155,41 @@ class Agents(nn.Module):
         self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_logprobs(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_logprobs(self, obs: Tensor) -> Tensor:
         """Log-probabilities of all actions, (..., N, A): what the analytic KL needs."""
         return torch.log_softmax(self._run(self.actor, obs), dim=-1)
 
 
-def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
+def categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor) -> Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
 
 
-def dpo_policy_loss(
-    ratio: torch.Tensor, advantages: torch.Tensor, kl: torch.Tensor, beta1: torch.Tensor, beta2: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def dpo_policy_loss(ratio: Tensor, advantages: Tensor, kl: Tensor, beta1: Tensor, beta2: Tensor) -> Tensor:
     """Per-agent DPO loss, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL. Inputs (batch, N)."""
     mean_kl = kl.mean(0).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative, and sqrt of it NaN
     surrogate = (ratio * advantages).mean(0) / ratio.shape[-1]  # 1/N: N agents share the team's advantage
-    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
+    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl
 
 
-def adapt_betas(
-    beta1: torch.Tensor, beta2: torch.Tensor, kl: torch.Tensor, d_target: float, delta: float, omega: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+def adapt_betas(beta1: Tensor, beta2: Tensor, kl: Tensor, args: Args) -> tuple[Tensor, Tensor]:
     """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega."""
+    d_target, delta, omega = args.d_target, args.delta, args.omega
     factor = torch.where(kl > d_target * delta, omega, torch.where(kl < d_target / delta, 1.0 / omega, 1.0))
-    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
+    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX) * args.sqrt_penalty, (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
 def minibatch_loss(
-    agents: Agents,
-    args: Args,
-    obs: torch.Tensor,
-    old_logprobs: torch.Tensor,
-    actions: torch.Tensor,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
-    beta1: torch.Tensor,
-    beta2: torch.Tensor,
-) -> tuple[torch.Tensor, ...]:
+    agents: Agents, args: Args, obs: Tensor, old_logprobs: Tensor, actions: Tensor, advantages: Tensor,
+    returns: Tensor, beta1: Tensor, beta2: Tensor
+) -> tuple[Tensor, ...]:  # fmt: skip
     """One minibatch's loss, the agents' losses summed (their parameters are disjoint, so each gets only its own
     gradient), and what is logged. One function so that `torch.compile` can fuse its elementwise work."""
     new_logprobs = agents.get_logprobs(obs)
@@ -221,7 +208,7 @@ def minibatch_loss(
 
     # Policy loss, per agent
     kl = categorical_kl(old_logprobs, new_logprobs)
-    pg_loss, mb_kl = dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    pg_loss, mb_kl = dpo_policy_loss(ratio, advantages, kl, beta1, beta2), kl.detach().mean(0)
 
     # Value loss, per agent
     v_loss = 0.5 * ((newvalue - returns) ** 2).mean(0)
@@ -250,10 +237,9 @@ if __name__ == "__main__":
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     # fused: one kernel for all of a step's arithmetic (Adam's default issues a dozen passes over the parameters)
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
-    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -265,14 +251,13 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
     start_time = time.time()
-    next_obs_np, _ = envs.reset(seed=args.seed)
-    next_obs = to_tensor(next_obs_np)
+    next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
         saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
@@ -286,8 +271,7 @@ if __name__ == "__main__":
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
         rollout_start = time.time()
@@ -368,31 +352,24 @@ if __name__ == "__main__":
                 )  # fmt: skip
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                optimizer.step()
 
         with torch.no_grad():  # DPO: adapt each agent's betas to its KL(pi_old || pi_new) over the whole batch
             iteration_kl = categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
-        for i in range(num_agents):
-            for tag, value in (("kl", iteration_kl), ("beta1", beta1), ("beta2", beta2)):
-                writer.add_scalar(f"dpo/{tag}/agent_{i}", value[i].item(), global_step)
-        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args.d_target, args.delta, args.omega)
-        check_finite("beta1", beta1, iteration, global_step)
-        check_finite("beta2", beta2, iteration, global_step)
-        beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
+        run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
+        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args)
         update_seconds = time.time() - update_start
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)

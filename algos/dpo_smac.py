@@ -9,7 +9,7 @@ from torch import Tensor
 
 from cleandpo.envs import smac
 from cleandpo.run import RESUME_MAY_CHANGE as MAY_CHANGE
-from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 
@@ -96,11 +96,9 @@ def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range; resolves `--backend auto` into backend_used."""
     require(args, "> 0", "learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm")
     require(args, "> 1", "delta", "omega")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
-    require(args, ">= 1", "eval_interval", "eval_episodes", "episode_limit")  # episode_limit None: the backend's
+    require(args, ">= 1", "hidden_size", "eval_interval", "eval_episodes", "episode_limit")  # None: the backend's
     require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef")
-    check_batches(args)
     if args.backend not in smac.BACKENDS:
         raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
     try:
@@ -213,42 +211,19 @@ def masked_entropy(logprobs: Tensor, action_mask: Tensor) -> Tensor:
 
 def dpo_policy_loss(
     ratio: Tensor, advantages: Tensor, kl: Tensor, alive: Tensor, beta1: Tensor, beta2: Tensor
-) -> tuple[Tensor, Tensor]:
+) -> Tensor:
     """Per-agent DPO loss over alive samples, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL."""
     mean_kl = masked_mean(kl, alive).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative
     surrogate = masked_mean(ratio * advantages, alive) / ratio.shape[-1]  # 1/N: N agents share the team's advantage
-    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
+    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl
 
 
-def adapt_betas(
-    beta1: Tensor, beta2: Tensor, kl: Tensor, active: Tensor, d_target: float, delta: float, omega: float
-) -> tuple[Tensor, Tensor]:
+def adapt_betas(beta1: Tensor, beta2: Tensor, kl: Tensor, active: Tensor, args: Args) -> tuple[Tensor, Tensor]:
     """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega."""
     factor = torch.ones_like(kl)  # agents not `active` (no alive sample in the batch, so no measured KL) keep theirs
-    factor[active & (kl > d_target * delta)] = omega
-    factor[active & (kl < d_target / delta)] = 1.0 / omega
-    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
-
-
-def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
-    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`.
-
-    Each agent chooses among the legal actions of `infos["action_mask"]` only (greedy: the most probable one).
-    """
-    obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
-    num_actions = envs.single_action_spaces[envs.agents[0]].n
-    agents = Agents(len(envs.agents), obs_size, num_actions, checkpoint["args"]["hidden_size"]).to(device)
-    agents.load_state_dict(checkpoint["agents"])
-
-    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
-        mask = np.stack([infos["action_mask"][a] for a in envs.agents], axis=1)
-        with torch.no_grad():
-            logprobs = agents.get_logprobs(x, torch.as_tensor(mask, dtype=torch.bool, device=device))
-        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
-        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
-
-    return act
+    factor[active & (kl > args.d_target * args.delta)] = args.omega
+    factor[active & (kl < args.d_target / args.delta)] = 1.0 / args.omega
+    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX) * args.sqrt_penalty, (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
 def env_state(envs: VectorEnv) -> dict | None:
@@ -279,8 +254,7 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -327,29 +301,23 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
-        agents.load_state_dict(saved["agents"])
-        actor_optimizer.load_state_dict(saved["actor_optimizer"])
-        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+        saved = run.restore(agents=agents, optimizer=optimizer)  # the state dicts of the networks and optimizer
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
-        saved_envs = saved["envs"] if "format" in saved else {"train": saved["envs"], "eval": saved["eval_envs"]}
-        if saved_envs["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
+        if saved["envs"]["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
             print("note: this backend saves no env state; the resumed run starts new episodes")
         else:
-            envs.set_state(saved_envs["train"])
-            eval_envs.set_state(saved_envs["eval"])
+            envs.set_state(saved["envs"]["train"])
+            eval_envs.set_state(saved["envs"]["eval"])
             next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
             next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-        run.restore_rng()
     start_step = global_step  # SPS counts this process's steps only
     mean_return = win_rate = eval_return = eval_win_rate = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
         rollout_start = time.time()
         env_seconds = 0.0
@@ -454,7 +422,8 @@ if __name__ == "__main__":
 
                 # Policy loss, per agent
                 kl = masked_categorical_kl(mb_old_logprobs, new_logprobs, mb_masks)
-                pg_loss, mb_kl = dpo_policy_loss(ratio, mb_advantages, kl, mb_alive, beta1, beta2)
+                pg_loss = dpo_policy_loss(ratio, mb_advantages, kl, mb_alive, beta1, beta2)
+                mb_kl = masked_mean(kl.detach(), mb_alive)  # logged only
 
                 # Value loss, per agent, over its alive samples only (like the policy and entropy terms)
                 v_loss = 0.5 * masked_mean((newvalue - b_returns[mb_inds]) ** 2, mb_alive)
@@ -464,16 +433,14 @@ if __name__ == "__main__":
                 loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
-                step_agents(actor_optimizer, actor_params, has_samples)
-                step_agents(critic_optimizer, critic_params, has_samples)
+                step_agents(optimizer, actor_params + critic_params, has_samples)
 
         # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over its alive samples of the batch
         with torch.no_grad():
@@ -481,15 +448,10 @@ if __name__ == "__main__":
             iteration_kl = masked_mean(batch_kl, b_alives)
         active = b_alives.sum(0) > 0
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
-        for i in range(num_agents):
-            if active[i]:  # an agent dead all batch long has no KL to report
-                writer.add_scalar(f"dpo/kl/agent_{i}", iteration_kl[i].item(), global_step)
-            writer.add_scalar(f"dpo/beta1/agent_{i}", beta1[i].item(), global_step)
-            writer.add_scalar(f"dpo/beta2/agent_{i}", beta2[i].item(), global_step)
-        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, active, args.d_target, args.delta, args.omega)
-        check_finite("beta1", beta1, iteration, global_step)
-        check_finite("beta2", beta2, iteration, global_step)
-        beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
+        for i in torch.nonzero(active).flatten().tolist():  # an agent dead all batch long has no KL to report
+            writer.add_scalar(f"dpo/kl/agent_{i}", iteration_kl[i].item(), global_step)
+        run.log_per_agent("dpo", global_step, beta1=beta1, beta2=beta2)
+        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, active, args)
         update_seconds = time.time() - update_start
 
         eval_start = time.time()
@@ -501,7 +463,7 @@ if __name__ == "__main__":
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)
@@ -520,18 +482,9 @@ if __name__ == "__main__":
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents.state_dict(),
-                actor_optimizer=actor_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(),
-                beta1=beta1,
-                beta2=beta2,
-                envs={"train": env_state(envs), "eval": env_state(eval_envs)},
-                next_obs=next_obs,
-                next_mask=next_mask,
-                next_alive=next_alive,
-                next_done=next_done,
-            )
+            env_states = {"train": env_state(envs), "eval": env_state(eval_envs)}
+            nexts = dict(next_obs=next_obs, next_mask=next_mask, next_alive=next_alive, next_done=next_done)
+            run.save(agents=agents, optimizer=optimizer, beta1=beta1, beta2=beta2, envs=env_states, **nexts)
 
     print(
         f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "

@@ -1,22 +1,14 @@
 # DPO on the random cooperative stochastic game; docs: docs/results/stochastic_game.md
-import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
+from torch import Tensor
 
 from cleandpo.envs import stochastic_game
-from cleandpo.run import (
-    ExperimentArgs,
-    Run,
-    check_batches,
-    check_finite,
-    clip_grad_norm_per_agent,
-    game_optimum,
-    require,
-)
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
 from cleandpo.vector import VectorEnv
 
 BETA_MIN, BETA_MAX, KL_EPS = 1e-6, 1e6, 1e-12  # betas kept finite; sqrt(D + KL_EPS): d sqrt(D)/dD is infinite at 0
@@ -29,8 +21,7 @@ class Args(ExperimentArgs):
     log_interval: int = 10
     """print a progress line every this many iterations"""
     compile: bool = True
-    """run each minibatch's loss (forward and backward) through `torch.compile`: 1.2x to 1.3x faster updates after
-    20-60 s of compiling once per process; `--no-compile` runs the same code eagerly (same results, to rounding)"""
+    """fuse each minibatch's loss and its backward with `torch.compile` (after 20-60 s); `--no-compile` runs eagerly"""
 
     # Task
     env_id: str = "stochastic_game"
@@ -99,17 +90,12 @@ def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "d_target", "beta1_init", "beta2_init", "max_grad_norm")
     require(args, "> 1", "delta", "omega")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef")
-    require(args, ">= 1", "num_states", "num_agents")
+    require(args, ">= 1", "hidden_size", "num_states", "num_agents")
     require(args, ">= 2", "num_actions")
-    if args.game_path is not None and not os.path.isfile(args.game_path):
-        raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
-    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -127,7 +113,7 @@ class AgentLinear(nn.Module):
         for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -153,38 +139,35 @@ class Agents(nn.Module):
         self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_logprobs(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_logprobs(self, obs: Tensor) -> Tensor:
         """Log-probabilities of all actions, (..., N, A): what the analytic KL needs."""
         return torch.log_softmax(self._run(self.actor, obs), dim=-1)
 
 
-def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
+def categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor) -> Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
 
 
-def dpo_policy_loss(
-    ratio: torch.Tensor, advantages: torch.Tensor, kl: torch.Tensor, beta1: torch.Tensor, beta2: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def dpo_policy_loss(ratio: Tensor, advantages: Tensor, kl: Tensor, beta1: Tensor, beta2: Tensor) -> Tensor:
     """Per-agent DPO loss, minimised: -(1/N) E[ratio A] + beta1 sqrt(D) + beta2 D, D = mean KL. Inputs (batch, N)."""
     mean_kl = kl.mean(0).clamp(min=0.0)  # rounding can make a near-zero KL slightly negative, and sqrt of it NaN
     surrogate = (ratio * advantages).mean(0) / ratio.shape[-1]  # 1/N: N agents share the team's advantage
-    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl, mean_kl
+    return -surrogate + beta1 * torch.sqrt(mean_kl + KL_EPS) + beta2 * mean_kl
 
 
-def adapt_betas(
-    beta1: torch.Tensor, beta2: torch.Tensor, kl: torch.Tensor, d_target: float, delta: float, omega: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+def adapt_betas(beta1: Tensor, beta2: Tensor, kl: Tensor, args: Args) -> tuple[Tensor, Tensor]:
     """The paper's per-agent rule: KL above d_target*delta -> betas * omega; below d_target/delta -> betas / omega."""
+    d_target, delta, omega = args.d_target, args.delta, args.omega
     factor = torch.where(kl > d_target * delta, omega, torch.where(kl < d_target / delta, 1.0 / omega, 1.0))
-    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX), (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
+    return (beta1 * factor).clamp(BETA_MIN, BETA_MAX) * args.sqrt_penalty, (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
 def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch.device) -> np.ndarray:
@@ -195,16 +178,9 @@ def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch
 
 
 def minibatch_loss(
-    agents: Agents,
-    args: Args,
-    obs: torch.Tensor,
-    old_logprobs: torch.Tensor,
-    actions: torch.Tensor,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
-    beta1: torch.Tensor,
-    beta2: torch.Tensor,
-) -> tuple[torch.Tensor, ...]:
+    agents: Agents, args: Args, obs: Tensor, old_logprobs: Tensor, actions: Tensor, advantages: Tensor,
+    returns: Tensor, beta1: Tensor, beta2: Tensor
+) -> tuple[Tensor, ...]:  # fmt: skip
     """One minibatch's loss, the agents' losses summed (their parameters are disjoint, so each gets only its own
     gradient), and what is logged. One function so that `torch.compile` can fuse its elementwise work."""
     new_logprobs = agents.get_logprobs(obs)
@@ -223,7 +199,7 @@ def minibatch_loss(
 
     # Policy loss, per agent
     kl = categorical_kl(old_logprobs, new_logprobs)
-    pg_loss, mb_kl = dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    pg_loss, mb_kl = dpo_policy_loss(ratio, advantages, kl, beta1, beta2), kl.detach().mean(0)
 
     # Value loss, per agent
     v_loss = 0.5 * ((newvalue - returns) ** 2).mean(0)
@@ -255,10 +231,9 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
-    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -270,14 +245,13 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
     start_time = time.time()
-    next_obs_np, _ = envs.reset(seed=args.seed)
-    next_obs = to_tensor(next_obs_np)
+    next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
     if run.saved:  # continue exactly where the saved run stood
@@ -292,8 +266,7 @@ if __name__ == "__main__":
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
         rollout_start = time.time()
         episode_returns, episode_lengths = [], []
@@ -365,31 +338,24 @@ if __name__ == "__main__":
                 )  # fmt: skip
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                optimizer.step()
 
         with torch.no_grad():  # DPO: adapt each agent's betas to its KL(pi_old || pi_new) over the whole batch
             iteration_kl = categorical_kl(b_logprobs, agents.get_logprobs(b_obs)).mean(0)
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
-        for i in range(num_agents):
-            for tag, value in (("kl", iteration_kl), ("beta1", beta1), ("beta2", beta2)):
-                writer.add_scalar(f"dpo/{tag}/agent_{i}", value[i].item(), global_step)
-        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args.d_target, args.delta, args.omega)
-        check_finite("beta1", beta1, iteration, global_step)
-        check_finite("beta2", beta2, iteration, global_step)
-        beta1 = beta1 * args.sqrt_penalty  # --no-sqrt-penalty (IPPO-KL): beta1 stays 0
+        run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
+        beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args)
         update_seconds = time.time() - update_start
         # exact evaluation of the current joint policy, which this game allows
         eval_start = time.time()
         true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-        eval_seconds = time.time() - eval_start
+        writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
         if previous_true_return is not None:
             non_decreasing += true_return >= previous_true_return - 1e-9
         previous_true_return = true_return
@@ -397,7 +363,7 @@ if __name__ == "__main__":
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("charts/true_return", true_return, global_step)
         writer.add_scalar("charts/optimal_return", optimal_return, global_step)
         writer.add_scalar("charts/normalized_score", normalized_score, global_step)
@@ -411,7 +377,6 @@ if __name__ == "__main__":
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
         writer.add_scalar("perf/update_seconds", update_seconds, global_step)
-        writer.add_scalar("perf/eval_seconds", eval_seconds, global_step)
         if iteration % args.log_interval == 0 or iteration == args.num_iterations:
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
@@ -424,13 +389,11 @@ if __name__ == "__main__":
             monotonicity = dict(previous_true_return=previous_true_return, non_decreasing=non_decreasing)
             run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done, **monotonicity)
 
-    final_policy = policy_table(agents, game.num_states, num_agents, device)
-    greedy_policy = np.eye(num_actions)[final_policy.argmax(-1)]
+    greedy_policy = np.eye(num_actions)[policy_table(agents, game.num_states, num_agents, device).argmax(-1)]
     monotonic = non_decreasing / max(args.num_iterations - 1, 1)
     print(
-        f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), "
-        f"optimal {optimal_return:.2f}, random {random_return:.2f}; "
-        f"true return did not decrease in {monotonic:.0%} of iterations"
+        f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), optimal "
+        f"{optimal_return:.2f}, random {random_return:.2f}; did not decrease in {monotonic:.0%} of iterations"
     )
     envs.close()
     run.close()

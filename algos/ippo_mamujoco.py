@@ -6,9 +6,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 from gymnasium.wrappers.utils import RunningMeanStd
+from torch import Tensor
 
 from cleandpo.envs import mamujoco
-from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 PAPER_PARTITIONS = {"HalfCheetah": "3x2", "Hopper": "3x1", "Walker2d": "3x2", "Ant": "4x2", "Humanoid": "17x1"}
@@ -85,8 +86,7 @@ class Args(ExperimentArgs):
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size", "episode_length")
-    require(args, ">= 1", "video_interval", "video_size")
+    require(args, ">= 1", "hidden_size", "episode_length", "video_interval", "video_size")
     require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef", "agent_obsk")
     partitions, modes = mamujoco.partitions(), mamujoco.OBSERVATION_MODES
@@ -97,7 +97,6 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--agent-conf {args.agent_conf!r} is not a partition of {args.env_id}; valid: {confs}")
     if args.observation_mode not in modes:
         raise ValueError(f"--observation-mode {args.observation_mode!r} is not valid; valid: {', '.join(modes)}")
-    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -123,7 +122,7 @@ class AgentLinear(nn.Module):
             # each agent's own block initialised as its own nn.Linear(n_in, n_out) would be
             torch.nn.init.orthogonal_(agent_weight[:n_in, :n_out].T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -157,32 +156,30 @@ class Agents(nn.Module):
         self.register_buffer("action_mask", mask.float())
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_mean_logstd(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def get_mean_logstd(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """Mean and log-std of every agent's Gaussian, (..., N, A) each: what the analytic KL needs."""
         mean = self._run(self.actor_mean, obs)
         return mean, self.actor_logstd.expand_as(mean)
 
 
-def gaussian_logprob(action: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor, mask: torch.Tensor):
+def gaussian_logprob(action: Tensor, mean: Tensor, logstd: Tensor, mask: Tensor):
     """log N(action | mean, exp(logstd)^2) summed over the agent's own action dimensions."""
     per_dim = -0.5 * ((action - mean) / logstd.exp()) ** 2 - logstd - 0.5 * np.log(2 * np.pi)
     return (per_dim * mask).sum(-1)
 
 
-def gaussian_entropy(logstd: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def gaussian_entropy(logstd: Tensor, mask: Tensor) -> Tensor:
     return ((0.5 + 0.5 * np.log(2 * np.pi) + logstd) * mask).sum(-1)
 
 
-def gaussian_kl(
-    old_mean: torch.Tensor, old_logstd: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor, mask: torch.Tensor
-) -> torch.Tensor:
+def gaussian_kl(old_mean: Tensor, old_logstd: Tensor, mean: Tensor, logstd: Tensor, mask: Tensor) -> Tensor:
     """KL(pi_old || pi_new) of diagonal Gaussians in closed form, summed over the agent's own action dimensions."""
     var_ratio = (2 * (old_logstd - logstd)).exp()
     per_dim = logstd - old_logstd + 0.5 * (var_ratio + ((old_mean - mean) / logstd.exp()) ** 2 - 1)
@@ -202,7 +199,7 @@ def normalize(raw: np.ndarray, mean: np.ndarray, var: np.ndarray) -> np.ndarray:
     return np.clip((raw - mean) / np.sqrt(var + 1e-8), -OBS_CLIP, OBS_CLIP).astype(np.float32)
 
 
-def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
@@ -246,8 +243,8 @@ if __name__ == "__main__":
     agents = Agents(obs_sizes, action_sizes, args.hidden_size).to(device)
     actor_params = list(agents.actor_mean.parameters()) + [agents.actor_logstd]
     critic_params = list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
     obs_rms = RunningMeanStd(shape=(num_agents, obs_size))  # per agent; observations are normalised once, here
     return_rms = RunningMeanStd(shape=())  # of the discounted return, whose std scales the rewards
     discounted_return = np.zeros(args.num_envs)
@@ -262,10 +259,10 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
-    def observe(per_agent: dict[str, np.ndarray], update: bool = True) -> torch.Tensor:
+    def observe(per_agent: dict[str, np.ndarray], update: bool = True) -> Tensor:
         """Observations the agents act on first update the running statistics, then are normalised by them."""
         raw = padded_obs(per_agent, agent_ids, obs_size)
         if update:
@@ -275,28 +272,22 @@ if __name__ == "__main__":
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
     start_time = time.time()
-    next_obs_np, _ = envs.reset(seed=args.seed)
-    next_obs = observe(next_obs_np)
+    next_obs = observe(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
-    if saved := run.saved:  # continue exactly where the saved run stood
-        agents.load_state_dict(saved["agents"])
-        actor_optimizer.load_state_dict(saved["actor_optimizer"])
-        critic_optimizer.load_state_dict(saved["critic_optimizer"])
+    if run.saved:  # continue exactly where the saved run stood
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizer and envs
         vars(obs_rms).update(saved["obs_rms"])  # Gymnasium's RunningMeanStd: mean, var and count
         vars(return_rms).update(saved["return_rms"])
         discounted_return = saved["discounted_return"]
-        envs.set_state(saved["envs"])
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-        run.restore_rng()
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = mean_length = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
         rollout_start = time.time()
@@ -407,20 +398,18 @@ if __name__ == "__main__":
                 loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                optimizer.step()
 
         sps = int((iteration - start_iteration + 1) * args.batch_size / (time.time() - start_time))  # this process
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         action_std = agents.actor_logstd.exp()[agents.action_mask.bool()].mean()
         writer.add_scalar("charts/action_std", action_std.item(), global_step)
         writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
@@ -441,17 +430,8 @@ if __name__ == "__main__":
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents.state_dict(),
-                actor_optimizer=actor_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(),
-                obs_rms=vars(obs_rms),  # the policy acts on observations normalised by these statistics
-                return_rms=vars(return_rms),
-                discounted_return=discounted_return,
-                envs=envs.get_state(),
-                next_obs=next_obs,
-                next_done=next_done,
-            )
+            rms = dict(obs_rms=vars(obs_rms), return_rms=vars(return_rms), discounted_return=discounted_return)
+            run.save(**stateful, **rms, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, episodic length {mean_length:.0f} (last episodes logged)")
     envs.close()

@@ -5,9 +5,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn as nn
+from torch import Tensor
 
 from cleandpo.envs import mpe
-from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 
@@ -22,8 +23,7 @@ class Args(ExperimentArgs):
     log_interval: int = 10
     """print a progress line every this many iterations"""
     compile: bool = True
-    """run each minibatch's loss (forward and backward) through `torch.compile`: 1.2x to 1.3x faster updates after
-    20-60 s of compiling once per process; `--no-compile` runs the same code eagerly (same results, to rounding)"""
+    """fuse each minibatch's loss and its backward with `torch.compile` (after 20-60 s); `--no-compile` runs eagerly"""
 
     # Task
     env_id: str = "simple_spread"
@@ -81,17 +81,14 @@ class Args(ExperimentArgs):
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm", "success_threshold")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size", "num_agents")
-    require(args, ">= 1", "episode_length", "video_interval")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    require(args, ">= 1", "hidden_size", "num_agents", "episode_length", "video_interval")
+    require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef", "collision_penalty")
     require(args, "> 0", "vision")  # None: the task's default
     if args.env_id not in mpe.TASKS:
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: {', '.join(mpe.TASKS)}")
     if args.env_id == "line_control" and args.num_agents < 2:
         raise ValueError(f"--num-agents must be >= 2 for line_control, got {args.num_agents}")
-    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -119,7 +116,7 @@ class AgentLinear(nn.Module):
         for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -145,37 +142,32 @@ class Agents(nn.Module):
         self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_logprobs(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_logprobs(self, obs: Tensor) -> Tensor:
         """Log-probabilities of all actions, (..., N, A): what the analytic KL needs."""
         return torch.log_softmax(self._run(self.actor, obs), dim=-1)
 
 
-def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
+def categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor) -> Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
 
 
-def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
 def minibatch_loss(
-    agents: Agents,
-    args: Args,
-    obs: torch.Tensor,
-    old_logprobs: torch.Tensor,
-    actions: torch.Tensor,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
-) -> tuple[torch.Tensor, ...]:
+    agents: Agents, args: Args, obs: Tensor, old_logprobs: Tensor, actions: Tensor, advantages: Tensor,
+    returns: Tensor
+) -> tuple[Tensor, ...]:  # fmt: skip
     """One minibatch's loss, the agents' losses summed (their parameters are disjoint, so each gets only its own
     gradient), and what is logged. One function so that `torch.compile` can fuse its elementwise work."""
     new_logprobs = agents.get_logprobs(obs)
@@ -224,10 +216,9 @@ if __name__ == "__main__":
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     # fused: one kernel for all of a step's arithmetic (Adam's default issues a dozen passes over the parameters)
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
-    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
@@ -237,14 +228,13 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
     start_time = time.time()
-    next_obs_np, _ = envs.reset(seed=args.seed)
-    next_obs = to_tensor(next_obs_np)
+    next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
         saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
@@ -257,8 +247,7 @@ if __name__ == "__main__":
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
         rollout_start = time.time()
@@ -341,21 +330,19 @@ if __name__ == "__main__":
                 clipfracs += [clipfrac.item()]
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                optimizer.step()
 
         update_seconds = time.time() - update_start
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from cleandpo.envs import smac
 from cleandpo.run import RESUME_MAY_CHANGE as MAY_CHANGE
-from cleandpo.run import ExperimentArgs, Run, check_batches, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
 from cleandpo.vector import VectorEnv
 
 
@@ -83,11 +83,9 @@ MASKED_LOGIT = -1e8  # finite: with -inf, p log p of an illegal action is 0 * -i
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range; resolves `--backend auto` into backend_used."""
     require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
-    require(args, ">= 1", "eval_interval", "eval_episodes", "episode_limit")  # episode_limit None: the backend's
+    require(args, ">= 1", "hidden_size", "eval_interval", "eval_episodes", "episode_limit")  # None: the backend's
     require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef")
-    check_batches(args)
     if args.backend not in smac.BACKENDS:
         raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
     try:
@@ -205,27 +203,6 @@ def ppo_policy_loss(ratio: Tensor, advantages: Tensor, alive: Tensor, clip_coef:
     return masked_mean(torch.max(pg_loss1, pg_loss2), alive)
 
 
-def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
-    """The saved agents as `act(obs, infos, greedy) -> actions`, for `python -m cleandpo.evaluate`.
-
-    Each agent chooses among the legal actions of `infos["action_mask"]` only (greedy: the most probable one).
-    """
-    obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
-    num_actions = envs.single_action_spaces[envs.agents[0]].n
-    agents = Agents(len(envs.agents), obs_size, num_actions, checkpoint["args"]["hidden_size"]).to(device)
-    agents.load_state_dict(checkpoint["agents"])
-
-    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
-        mask = np.stack([infos["action_mask"][a] for a in envs.agents], axis=1)
-        with torch.no_grad():
-            logprobs = agents.get_logprobs(x, torch.as_tensor(mask, dtype=torch.bool, device=device))
-        action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
-        return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
-
-    return act
-
-
 def env_state(envs: VectorEnv) -> dict | None:
     """The env's state for a checkpoint; None on sc2, which cannot save a game (a resumed run starts new episodes)."""
     try:
@@ -254,8 +231,7 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
@@ -300,28 +276,22 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.saved
-        agents.load_state_dict(saved["agents"])
-        actor_optimizer.load_state_dict(saved["actor_optimizer"])
-        critic_optimizer.load_state_dict(saved["critic_optimizer"])
-        saved_envs = saved["envs"] if "format" in saved else {"train": saved["envs"], "eval": saved["eval_envs"]}
-        if saved_envs["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
+        saved = run.restore(agents=agents, optimizer=optimizer)  # the state dicts of the networks and optimizer
+        if saved["envs"]["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
             print("note: this backend saves no env state; the resumed run starts new episodes")
         else:
-            envs.set_state(saved_envs["train"])
-            eval_envs.set_state(saved_envs["eval"])
+            envs.set_state(saved["envs"]["train"])
+            eval_envs.set_state(saved["envs"]["eval"])
             next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
             next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-        run.restore_rng()
     start_step = global_step  # SPS counts this process's steps only
     mean_return = win_rate = eval_return = eval_win_rate = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
         rollout_start = time.time()
         env_seconds = 0.0
@@ -439,16 +409,14 @@ if __name__ == "__main__":
                 loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
-                step_agents(actor_optimizer, actor_params, has_samples)
-                step_agents(critic_optimizer, critic_params, has_samples)
+                step_agents(optimizer, actor_params + critic_params, has_samples)
 
         update_seconds = time.time() - update_start
 
@@ -461,7 +429,7 @@ if __name__ == "__main__":
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.mean().item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.mean().item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.mean().item(), global_step)
@@ -481,16 +449,9 @@ if __name__ == "__main__":
             )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            run.save(
-                agents=agents.state_dict(),
-                actor_optimizer=actor_optimizer.state_dict(),
-                critic_optimizer=critic_optimizer.state_dict(),
-                envs={"train": env_state(envs), "eval": env_state(eval_envs)},
-                next_obs=next_obs,
-                next_mask=next_mask,
-                next_alive=next_alive,
-                next_done=next_done,
-            )
+            env_states = {"train": env_state(envs), "eval": env_state(eval_envs)}
+            nexts = dict(next_obs=next_obs, next_mask=next_mask, next_alive=next_alive, next_done=next_done)
+            run.save(agents=agents, optimizer=optimizer, envs=env_states, **nexts)
 
     print(
         f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "

@@ -1,22 +1,14 @@
 # IPPO (PPO-clip per agent) on the random cooperative stochastic game; docs: docs/results/stochastic_game.md
-import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn as nn
+from torch import Tensor
 
 from cleandpo.envs import stochastic_game
-from cleandpo.run import (
-    ExperimentArgs,
-    Run,
-    check_batches,
-    check_finite,
-    clip_grad_norm_per_agent,
-    game_optimum,
-    require,
-)
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
 from cleandpo.vector import VectorEnv
 
 
@@ -27,8 +19,7 @@ class Args(ExperimentArgs):
     log_interval: int = 10
     """print a progress line every this many iterations"""
     compile: bool = True
-    """run each minibatch's loss (forward and backward) through `torch.compile`: 1.2x to 1.3x faster updates after
-    20-60 s of compiling once per process; `--no-compile` runs the same code eagerly (same results, to rounding)"""
+    """fuse each minibatch's loss and its backward with `torch.compile` (after 20-60 s); `--no-compile` runs eagerly"""
 
     # Task
     env_id: str = "stochastic_game"
@@ -86,17 +77,12 @@ class Args(ExperimentArgs):
 def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm")
-    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden_size")
-    if not 0 <= args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        raise ValueError(f"--gamma and --gae-lambda must be in [0, 1], got {args.gamma} and {args.gae_lambda}")
+    require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef")
-    require(args, ">= 1", "num_states", "num_agents")
+    require(args, ">= 1", "hidden_size", "num_states", "num_agents")
     require(args, ">= 2", "num_actions")
-    if args.game_path is not None and not os.path.isfile(args.game_path):
-        raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
-    check_batches(args)
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -114,7 +100,7 @@ class AgentLinear(nn.Module):
         for agent_weight in self.weight.data:  # each agent's slice initialised as its own nn.Linear would be
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: Tensor) -> Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
@@ -140,24 +126,24 @@ class Agents(nn.Module):
         self.actor = agent_mlp(num_agents, obs_size, hidden, num_actions, head_std=0.01)
 
     @staticmethod
-    def _run(net: nn.Sequential, obs: torch.Tensor) -> torch.Tensor:
+    def _run(net: nn.Sequential, obs: Tensor) -> Tensor:
         flat = obs.reshape(-1, *obs.shape[-2:]).transpose(0, 1)  # (N, batch, obs)
         return net(flat).transpose(0, 1).reshape(*obs.shape[:-1], -1)
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_value(self, obs: Tensor) -> Tensor:
         return self._run(self.critic, obs).squeeze(-1)
 
-    def get_logprobs(self, obs: torch.Tensor) -> torch.Tensor:
+    def get_logprobs(self, obs: Tensor) -> Tensor:
         """Log-probabilities of all actions, (..., N, A): what the analytic KL needs."""
         return torch.log_softmax(self._run(self.actor, obs), dim=-1)
 
 
-def categorical_kl(old_logprobs: torch.Tensor, new_logprobs: torch.Tensor) -> torch.Tensor:
+def categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor) -> Tensor:
     """KL(pi_old || pi_new) summed over the action axis."""
     return (old_logprobs.exp() * (old_logprobs - new_logprobs)).sum(-1)
 
 
-def ppo_policy_loss(ratio: torch.Tensor, advantages: torch.Tensor, clip_coef: float) -> torch.Tensor:
+def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
@@ -170,14 +156,9 @@ def policy_table(agents: Agents, num_states: int, num_agents: int, device: torch
 
 
 def minibatch_loss(
-    agents: Agents,
-    args: Args,
-    obs: torch.Tensor,
-    old_logprobs: torch.Tensor,
-    actions: torch.Tensor,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
-) -> tuple[torch.Tensor, ...]:
+    agents: Agents, args: Args, obs: Tensor, old_logprobs: Tensor, actions: Tensor, advantages: Tensor,
+    returns: Tensor
+) -> tuple[Tensor, ...]:  # fmt: skip
     """One minibatch's loss, the agents' losses summed (their parameters are disjoint, so each gets only its own
     gradient), and what is logged. One function so that `torch.compile` can fuse its elementwise work."""
     new_logprobs = agents.get_logprobs(obs)
@@ -229,10 +210,9 @@ if __name__ == "__main__":
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
-    actor_optimizer = torch.optim.Adam(actor_params, lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
-    stateful = dict(agents=agents, actor_optimizer=actor_optimizer, critic_optimizer=critic_optimizer, envs=envs)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
@@ -242,14 +222,13 @@ if __name__ == "__main__":
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
 
-    def to_tensor(per_agent: dict[str, np.ndarray]) -> torch.Tensor:
+    def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
     start_time = time.time()
-    next_obs_np, _ = envs.reset(seed=args.seed)
-    next_obs = to_tensor(next_obs_np)
+    next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
     if run.saved:  # continue exactly where the saved run stood
@@ -263,8 +242,7 @@ if __name__ == "__main__":
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
-            for optimizer in (actor_optimizer, critic_optimizer):
-                optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+            optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
         rollout_start = time.time()
         episode_returns, episode_lengths = [], []
@@ -338,21 +316,19 @@ if __name__ == "__main__":
                 clipfracs += [clipfrac.item()]
                 check_finite("loss", loss, iteration, global_step)
 
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)
                 check_finite("actor gradient norm", actor_norms, iteration, global_step)
                 critic_norms = clip_grad_norm_per_agent(critic_params, args.max_grad_norm)
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
-                actor_optimizer.step()
-                critic_optimizer.step()
+                optimizer.step()
 
         update_seconds = time.time() - update_start
         # exact evaluation of the current joint policy, which this game allows
         eval_start = time.time()
         true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-        eval_seconds = time.time() - eval_start
+        writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
         if previous_true_return is not None:
             non_decreasing += true_return >= previous_true_return - 1e-9
         previous_true_return = true_return
@@ -360,7 +336,7 @@ if __name__ == "__main__":
         sps = int((global_step - start_step) / (time.time() - start_time))
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", actor_optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("charts/true_return", true_return, global_step)
         writer.add_scalar("charts/optimal_return", optimal_return, global_step)
         writer.add_scalar("charts/normalized_score", normalized_score, global_step)
@@ -375,7 +351,6 @@ if __name__ == "__main__":
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
         writer.add_scalar("perf/update_seconds", update_seconds, global_step)
-        writer.add_scalar("perf/eval_seconds", eval_seconds, global_step)
         if iteration % args.log_interval == 0 or iteration == args.num_iterations:
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
@@ -388,13 +363,11 @@ if __name__ == "__main__":
             monotonicity = dict(previous_true_return=previous_true_return, non_decreasing=non_decreasing)
             run.save(**stateful, next_obs=next_obs, next_done=next_done, **monotonicity)
 
-    final_policy = policy_table(agents, game.num_states, num_agents, device)
-    greedy_policy = np.eye(num_actions)[final_policy.argmax(-1)]
+    greedy_policy = np.eye(num_actions)[policy_table(agents, game.num_states, num_agents, device).argmax(-1)]
     monotonic = non_decreasing / max(args.num_iterations - 1, 1)
     print(
-        f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), "
-        f"optimal {optimal_return:.2f}, random {random_return:.2f}; "
-        f"true return did not decrease in {monotonic:.0%} of iterations"
+        f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), optimal "
+        f"{optimal_return:.2f}, random {random_return:.2f}; did not decrease in {monotonic:.0%} of iterations"
     )
     envs.close()
     run.close()

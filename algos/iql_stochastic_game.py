@@ -1,5 +1,4 @@
 # Independent Q-learning (a DQN per agent) on the random stochastic game; docs: docs/results/stochastic_game.md
-import os
 import time
 from dataclasses import dataclass
 
@@ -72,7 +71,6 @@ def check_args(args: Args) -> None:
     """Fail before any work, naming the bad value and the valid range."""
     require(args, "> 0", "learning_rate", "max_grad_norm", "exploration_fraction")
     require(args, ">= 1", "num_envs", "buffer_size", "batch_size", "target_network_frequency", "train_frequency")
-    require(args, ">= 1", "hidden_size")
     require(args, "in [0, 1]", "gamma", "tau", "start_e", "end_e")
     if args.buffer_size < args.num_envs:
         raise ValueError(
@@ -81,10 +79,8 @@ def check_args(args: Args) -> None:
         )
     if args.eval_frequency < args.num_envs:
         raise ValueError(f"--eval-frequency {args.eval_frequency} must be >= --num-envs {args.num_envs}")
-    require(args, ">= 1", "num_states", "num_agents")
+    require(args, ">= 1", "hidden_size", "num_states", "num_agents")
     require(args, ">= 2", "num_actions")
-    if args.game_path is not None and not os.path.isfile(args.game_path):
-        raise ValueError(f"--game-path {args.game_path!r} is not a file (an .npz with `reward` and `transition`)")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
     if args.total_timesteps <= args.learning_starts:

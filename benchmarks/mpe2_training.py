@@ -64,9 +64,9 @@ def mpe2_ippo(total_timesteps: int, extra: str, seed: int) -> dict[str, float]:
     next_obs = stack([env.reset(seed=seed * 10_000 + index)[0] for index, env in enumerate(envs)])
     obs_size, num_actions = next_obs.shape[-1], envs[0].action_space(agent_ids[0]).n
     agents = module.Agents(NUM_AGENTS, obs_size, num_actions, args.hidden_size)
-    actor_optimizer = torch.optim.Adam(agents.actor.parameters(), lr=args.learning_rate, eps=1e-5)
-    critic_optimizer = torch.optim.Adam(agents.critic.parameters(), lr=args.learning_rate, eps=1e-5)
-    update = make_update(module, args, agents, actor_optimizer, critic_optimizer)
+    params = [*agents.actor.parameters(), *agents.critic.parameters()]
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)  # as the scripts
+    update = make_update(module, args, agents, optimizer)
 
     shape = (args.num_steps, args.num_envs, NUM_AGENTS)
     obs = torch.zeros((*shape, obs_size))

@@ -106,8 +106,7 @@ def make_update(
     module: ModuleType,
     args: Any,
     agents: torch.nn.Module,
-    actor_optimizer: torch.optim.Optimizer,
-    critic_optimizer: torch.optim.Optimizer,
+    optimizer: torch.optim.Optimizer,
     compiled: bool = False,
     bfloat16: bool = False,
 ) -> Callable[..., None]:
@@ -131,8 +130,7 @@ def make_update(
             module.clip_grad_norm_per_agent(actor_params, args.max_grad_norm),
             module.clip_grad_norm_per_agent(critic_params, args.max_grad_norm),
         )
-        actor_optimizer.step()
-        critic_optimizer.step()
+        optimizer.step()
         return norms
 
     if compiled:
@@ -166,8 +164,7 @@ def make_update(
                 if not dpo:
                     clipfracs.append(logged[-1].item())
                 module.check_finite("loss", loss, 0, 0)
-                actor_optimizer.zero_grad()
-                critic_optimizer.zero_grad()
+                optimizer.zero_grad()
                 loss.backward()
                 actor_norm, critic_norm = clip_and_step()
                 module.check_finite("actor", actor_norm, 0, 0)
@@ -178,7 +175,7 @@ def make_update(
             module.check_finite("KL", iteration_kl, 0, 0)
             for i in range(b_obs.shape[1]):  # the scripts read every agent's KL and betas for logging
                 _ = iteration_kl[i].item(), betas[0][i].item(), betas[1][i].item()
-            betas[:] = module.adapt_betas(*betas, iteration_kl, args.d_target, args.delta, args.omega)
+            betas[:] = module.adapt_betas(*betas, iteration_kl, args)
 
     return update
 
@@ -191,8 +188,8 @@ def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool =
     num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
     batch_size = args.num_envs * args.num_steps
     agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
-    actor_optimizer = torch.optim.Adam(agents.actor.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    critic_optimizer = torch.optim.Adam(agents.critic.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    params = [*agents.actor.parameters(), *agents.critic.parameters()]
+    optimizer = torch.optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)  # the scripts' one optimizer
     b_obs = torch.randn(batch_size, num_agents, obs_size)
     with torch.no_grad():
         b_logprobs = agents.get_logprobs(b_obs)
@@ -200,7 +197,7 @@ def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool =
     b_advantages, b_returns = torch.randn(batch_size, num_agents), torch.randn(batch_size, num_agents)
     dpo = script.startswith("dpo")
     betas = [torch.full((num_agents,), args.beta1_init), torch.full((num_agents,), args.beta2_init)] if dpo else []
-    update = make_update(module, args, agents, actor_optimizer, critic_optimizer, compiled, bfloat16)
+    update = make_update(module, args, agents, optimizer, compiled, bfloat16)
     return lambda: update(b_obs, b_logprobs, b_actions, b_advantages, b_returns, betas)
 
 

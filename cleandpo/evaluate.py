@@ -61,7 +61,8 @@ def load_script(checkpoint: dict, script: str | None) -> ModuleType:
 
 def categorical_policy(module: ModuleType, checkpoint: dict, envs, device) -> Callable:
     """The saved agents of a script with categorical policies (its `Agents(num_agents, obs, actions, hidden)` with
-    `get_logprobs`) as `act(obs, infos, greedy) -> actions`."""
+    `get_logprobs(obs)`, or `get_logprobs(obs, action_mask)` where the env's infos carry an "action_mask") as
+    `act(obs, infos, greedy) -> actions`; with a mask, each agent chooses among its legal actions only."""
     import torch
 
     obs_size = envs.single_observation_spaces[envs.agents[0]].shape[0]
@@ -71,8 +72,12 @@ def categorical_policy(module: ModuleType, checkpoint: dict, envs, device) -> Ca
 
     def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
         x = torch.as_tensor(np.stack([obs[a] for a in envs.agents], axis=1), dtype=torch.float32, device=device)
+        masked = "action_mask" in infos
+        if masked:
+            mask = np.stack([infos["action_mask"][a] for a in envs.agents], axis=1)
+            mask = torch.as_tensor(mask, dtype=torch.bool, device=device)
         with torch.no_grad():
-            logprobs = agents.get_logprobs(x)
+            logprobs = agents.get_logprobs(x, mask) if masked else agents.get_logprobs(x)
         action = logprobs.argmax(-1) if greedy else torch.distributions.Categorical(logits=logprobs).sample()
         return {a: action[:, i].cpu().numpy() for i, a in enumerate(envs.agents)}
 

@@ -19,29 +19,32 @@ The pattern a script follows (this is dpo_mpe.py, shortened)::
         ...
 
     def check_args(args: Args) -> None:   # raise ValueError naming the option; Run prints it as one line, exit 2
-        require(args, "> 0", "learning_rate", "d_target")
+        require(args, "> 0", "learning_rate", "d_target")   # (Run adds the batch checks of a PPO-style script)
         ...
 
     if __name__ == "__main__":
-        run = Run(Args, check_args, __file__, finite=("agents", "beta1", "beta2"))  # CLI, --resume, checks, seeding
+        run = Run(Args, check_args, __file__)       # CLI, --resume, checks, seeding (files=(...): input files hashed)
         args = run.args
-        args.batch_size = ...                       # fields filled at run time
         envs = run.make_env(make_env)               # an env's ValueError is an argument error too (nothing written)
         writer = run.open()                         # runs/NAME, wandb, TensorBoard + hyperparameters; prints the folder
-        agents, optimizers, betas = ...
+        agents, optimizer, betas = ...
+        stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
         global_step, start_iteration = 0, 1
         if run.saved:                               # the checkpoint being resumed (a dict), else None
-            agents.load_state_dict(run.saved["agents"]) ...
-            global_step, start_iteration = run.saved["global_step"], run.saved["iteration"] + 1
-            run.restore_rng()                       # last: after everything that draws random numbers at start-up
+            saved = run.restore(**stateful)         # load_state_dict / set_state each, then the RNG streams
+            beta1, beta2 = saved["beta1"], saved["beta2"] ...
+            global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
         for iteration in range(start_iteration, args.num_iterations + 1):
             ...                                     # rollout, GAE, update, beta rule, logging
-            run.end_iteration(global_step, iteration, due=..., state=lambda: {"agents": agents.state_dict(), ...})
+            run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
+            if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
+                run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done)
         run.close()
 
-``Run.end_iteration`` saves (with ``--save-model``, when ``due``, or when Ctrl-C asked for a stop) the script's own
-state plus what this module adds: the format version, script name, args, run name, wandb id, iteration, global step,
-the RNG states and the sha256 of every input file named in ``files``. ``--resume`` checks all of it back.
+``Run.save`` writes (with ``--save-model``: every ``--save-interval`` iterations, after the last, and when Ctrl-C asked
+for a stop) the script's own state plus what this module adds: the format version, script name, args, run name, wandb
+id, iteration, global step, the RNG states and the sha256 of every input file named in ``files``. ``--resume`` checks
+all of it back, and ``Run.restore`` refuses (one line) a checkpoint that lacks a state the script restores.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-CHECKPOINT_FORMAT = 1  # bump when the layout of what `Run.end_iteration` writes changes incompatibly
+CHECKPOINT_FORMAT = 1  # bump when the layout of what `Run.save` adds changes incompatibly
 # options a resumed run may change: they decide how long the run goes on, how often it reports or saves, where it is
 # tracked and how many threads compute it, never what it computes
 RESUME_MAY_CHANGE = (
@@ -508,8 +511,17 @@ class VideoRecorder:
             self.frames = None
 
 
+def check_script_args(check_args: Callable[[Any], None], args: Any) -> None:
+    """What `Run` checks of a script's own options: its `check_args`, then `check_batches` for a PPO-style script."""
+    check_args(args)
+    if hasattr(args, "num_minibatches"):
+        check_batches(args)
+
+
 def check_batches(args: Any) -> None:
-    """PPO-style scripts: the minibatches divide the batch, and the budget holds at least one iteration."""
+    """PPO-style scripts (Run calls it after the script's `check_args`): the batch options are positive, the
+    minibatches divide the batch, and the budget holds at least one iteration."""
+    require(args, ">= 1", "num_envs", "num_steps", "num_minibatches", "update_epochs")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         raise ValueError(
@@ -580,7 +592,10 @@ class Run:
             if not args.exp_name:
                 args.exp_name = self.script[: -len(".py")] if self.script.endswith(".py") else self.script
             check_experiment_args(args)
-            check_args(args)
+            for name in self.files:  # input files named on the command line must exist before anything is built
+                if getattr(args, name) is not None and not os.path.isfile(getattr(args, name)):
+                    raise ValueError(f"{option(name)} {getattr(args, name)!r} is not a file")
+            check_script_args(check_args, args)
         except ValueError as error:
             argument_error(str(error))
         self.args = args
@@ -661,6 +676,12 @@ class Run:
 
         Call it last, after everything that draws random numbers at start-up (it calls `restore_rng`).
         """
+        missing = [name for name in objects if name not in self.saved]
+        if missing:  # a checkpoint of an older or newer layout of this script: refuse it before loading anything
+            argument_error(
+                f"--resume {self.args.resume!r} has no {', '.join(missing)} (it was saved by a version of "
+                f"{self.script} that keeps other state: {', '.join(k for k in self.saved if k not in BOOKKEEPING)})"
+            )
         for name, target in objects.items():
             (target.set_state if hasattr(target, "set_state") else target.load_state_dict)(self.saved[name])
         self.restore_rng()
@@ -720,6 +741,12 @@ class Run:
         if self.stop_requested:
             self._stop()
 
+    def log_per_agent(self, prefix: str, global_step: int, **values: torch.Tensor) -> None:
+        """Log each (N,) tensor of `values` as `{prefix}/{name}/agent_{i}`, one TensorBoard scalar per agent."""
+        for name, value in values.items():
+            for i, item in enumerate(value.tolist()):
+                self.writer.add_scalar(f"{prefix}/{name}/agent_{i}", item, global_step)
+
     def video_recorder(self, env: Any, enabled: bool, interval: int) -> VideoRecorder:
         """Records copy 0's episodes as GIFs (see VideoRecorder); does nothing when not `enabled`."""
         return VideoRecorder(self, env, enabled, interval)
@@ -745,7 +772,7 @@ class Run:
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
     def _on_interrupt(self, signum, frame) -> None:
-        # with --save-model and an iteration already done, finish the current one and save it (see end_iteration);
+        # with --save-model and an iteration already done, finish the current one and save it (see checkpoint_now);
         # a second Ctrl-C, or one with nothing to save, stops at once
         if self.writer is not None and self.args.save_model and self.progress is not None and not self.stop_requested:
             self.stop_requested = True

@@ -17,6 +17,7 @@ import torch
 from scripts_support import load_script, run_script
 
 from cleandpo import evaluate, run
+from cleandpo.run import check_script_args
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "reliability.md"
@@ -27,7 +28,7 @@ def script_args(name: str, **changes):
     args = module.Args()
     for field, value in changes.items():
         setattr(args, field, value)
-    module.check_args(args)
+    check_script_args(module.check_args, args)
 
 
 def stochastic_step(action):

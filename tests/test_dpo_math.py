@@ -8,6 +8,8 @@ import torch
 import torch.nn as nn
 from scripts_support import load_script
 
+from cleandpo.run import check_script_args
+
 dpo = load_script("dpo_stochastic_game")
 ippo = load_script("ippo_stochastic_game")
 
@@ -17,12 +19,11 @@ def test_dpo_loss_matches_hand_computation():
     advantages = torch.tensor([[1.0, -2.0], [3.0, 0.5]])
     kl = torch.tensor([[0.04, 0.0], [0.12, 0.02]])
     beta1, beta2 = torch.tensor([0.5, 2.0]), torch.tensor([0.1, 3.0])
-    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    loss = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
     # agent 0: surrogate (1.2*1 + 0.8*3)/2 / N(=2) = 0.9; D = 0.08 -> -0.9 + 0.5*sqrt(0.08) + 0.1*0.08
     # agent 1: surrogate (0.5*-2 + 1.0*0.5)/2 / 2 = -0.125; D = 0.01 -> 0.125 + 2*0.1 + 3*0.01
     expected = torch.tensor([-0.9 + 0.5 * math.sqrt(0.08) + 0.008, 0.125 + 0.2 + 0.03])
     torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
-    torch.testing.assert_close(mean_kl, torch.tensor([0.08, 0.01]))
 
 
 def test_ippo_clip_loss_matches_hand_computation():
@@ -38,9 +39,25 @@ def test_beta_rule_per_agent():
     beta1, beta2 = torch.tensor([0.01, 0.01, 0.01, 1e-6, 1e6]), torch.tensor([0.02, 0.02, 0.02, 1e-6, 1e6])
     # d_target 0.1, delta 1.5: band [0.0667, 0.15]
     kl = torch.tensor([0.2, 0.05, 0.1, 0.0, 1.0])
-    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, d_target=0.1, delta=1.5, omega=2.0)
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, dpo.Args(d_target=0.1, delta=1.5, omega=2.0))
     torch.testing.assert_close(new1, torch.tensor([0.02, 0.005, 0.01, dpo.BETA_MIN, dpo.BETA_MAX]))
     torch.testing.assert_close(new2, torch.tensor([0.04, 0.01, 0.02, dpo.BETA_MIN, dpo.BETA_MAX]))
+
+
+@pytest.mark.parametrize("script", ["dpo_stochastic_game", "dpo_mpe", "dpo_mamujoco", "dpo_smac"])
+def test_beta_rule_keeps_beta1_at_zero_without_the_sqrt_penalty(script):
+    """IPPO-KL (`--no-sqrt-penalty`): beta1 starts at 0 and the rule keeps it there; beta2 follows the rule as ever."""
+    module = load_script(script)
+    args = module.Args(d_target=0.1, delta=1.5, omega=2.0, sqrt_penalty=False)
+    kl = torch.tensor([0.2, 0.1, 0.0])
+    active = (torch.ones(3, dtype=torch.bool),) if script == "dpo_smac" else ()
+    new1, new2 = module.adapt_betas(torch.zeros(3), torch.full((3,), 0.04), kl, *active, args)
+    assert torch.equal(new1, torch.zeros(3))
+    torch.testing.assert_close(new2, torch.tensor([0.08, 0.04, 0.02]))
+    with_sqrt = module.adapt_betas(
+        torch.full((3,), 0.01), torch.full((3,), 0.04), kl, *active, module.Args(d_target=0.1)
+    )
+    torch.testing.assert_close(with_sqrt[0], torch.tensor([0.02, 0.01, 0.005]))
 
 
 def test_categorical_kl_matches_torch_distributions():
@@ -63,8 +80,8 @@ def test_first_minibatch_gradient_is_finite_at_zero_kl():
     actions = torch.randint(5, (32, 3, 1))
     ratio = (new_logprobs.gather(-1, actions) - old_logprobs.gather(-1, actions)).squeeze(-1).exp()
     kl = dpo.categorical_kl(old_logprobs, new_logprobs)
-    loss, mean_kl = dpo.dpo_policy_loss(ratio, torch.randn(32, 3), kl, torch.full((3,), 0.01), torch.full((3,), 0.01))
-    assert torch.all(mean_kl.abs() < 1e-6)
+    loss = dpo.dpo_policy_loss(ratio, torch.randn(32, 3), kl, torch.full((3,), 0.01), torch.full((3,), 0.01))
+    assert torch.all(kl.mean(0).abs() < 1e-6)
     loss.sum().backward()
     grads = torch.cat([p.grad.flatten() for p in agents.actor.parameters()])
     assert torch.isfinite(grads).all() and grads.abs().sum() > 0
@@ -133,7 +150,7 @@ def test_batched_agents_train_exactly_like_separate_modules_with_separate_adams(
         ratio = (new_logprobs.gather(-1, actions[..., None]) - old_logprobs.gather(-1, actions[..., None])).exp()
         norm_adv = (advantages - advantages.mean(0)) / (advantages.std(0) + 1e-8)
         kl = dpo.categorical_kl(old_logprobs, new_logprobs)
-        pg_loss, _ = dpo.dpo_policy_loss(ratio.squeeze(-1), norm_adv, kl, beta1, beta2)
+        pg_loss = dpo.dpo_policy_loss(ratio.squeeze(-1), norm_adv, kl, beta1, beta2)
         v_loss = 0.5 * ((agents.get_value(obs) - returns) ** 2).mean(0)
         for optimizer in batched_optimizers:
             optimizer.zero_grad()
@@ -192,7 +209,7 @@ def test_dpo_rejects_bad_arguments(field, value, message):
     args = dpo.Args()
     setattr(args, field, value)
     with pytest.raises(ValueError, match=message.replace("(", "\\(")):
-        dpo.check_args(args)
+        check_script_args(dpo.check_args, args)
 
 
 @pytest.mark.parametrize(
@@ -200,11 +217,11 @@ def test_dpo_rejects_bad_arguments(field, value, message):
     [
         ("clip_coef", -0.1, "--clip-coef must be > 0"),
         ("update_epochs", 0, "--update-epochs must be >= 1"),
-        ("gamma", 1.5, "--gamma and --gae-lambda must be in [0, 1]"),
+        ("gamma", 1.5, "--gamma must be in [0, 1], got 1.5"),
     ],
 )
 def test_ippo_rejects_bad_arguments(field, value, message):
     args = ippo.Args()
     setattr(args, field, value)
     with pytest.raises(ValueError, match=message.replace("[", "\\[")):
-        ippo.check_args(args)
+        check_script_args(ippo.check_args, args)

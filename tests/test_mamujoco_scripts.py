@@ -21,6 +21,8 @@ import torch.nn as nn
 from PIL import Image
 from scripts_support import ALGOS, load_script, scalars
 
+from cleandpo.run import check_script_args
+
 SCRIPTS = ("dpo_mamujoco", "ippo_mamujoco")
 TASKS = {"HalfCheetah": ["--env-id", "HalfCheetah", "--agent-conf", "3x2"], "Hopper": ["--env-id", "Hopper"]}
 # 2 iterations of 2 copies x 16 steps; 10-step episodes so that time limits (and bootstraps) fall inside rollouts
@@ -220,7 +222,7 @@ def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tiny_run):
 def test_check_args_names_the_bad_value(script, changes, message):
     module = load_script(script)
     with pytest.raises(ValueError, match=re.escape(message)):
-        module.check_args(module.Args(**changes))
+        check_script_args(module.check_args, module.Args(**changes))
 
 
 @pytest.mark.parametrize(
@@ -292,7 +294,7 @@ def test_first_minibatch_gradient_is_finite_at_zero_kl():
     mean, logstd = agents.get_mean_logstd(obs)
     kl = dpo.gaussian_kl(mean.detach(), logstd.detach(), mean, logstd, agents.action_mask)
     ratio = torch.ones(9, 2, requires_grad=True)
-    loss, _ = dpo.dpo_policy_loss(ratio, torch.randn(9, 2), kl, torch.ones(2), torch.ones(2))
+    loss = dpo.dpo_policy_loss(ratio, torch.randn(9, 2), kl, torch.ones(2), torch.ones(2))
     loss.sum().backward()
     assert all(torch.isfinite(p.grad).all() for p in agents.actor_mean.parameters())
 
@@ -352,20 +354,19 @@ def test_dpo_loss_matches_hand_computation_for_three_agents():
     advantages = torch.tensor([[0.6, -1.0, 2.0], [0.0, 1.0, -2.0]])
     kl = torch.tensor([[0.09, 0.0, 0.5], [0.0, 0.0, 0.3]])
     beta1, beta2 = torch.tensor([1.0, 0.5, 0.0]), torch.tensor([2.0, 0.0, 10.0])
-    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    loss = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
     # N = 3. agent 0: surrogate (0.6 + 0) / 2 / 3 = 0.1; D = 0.045 -> -0.1 + sqrt(0.045) + 2 * 0.045
     # agent 1: surrogate (-2 + 1) / 2 / 3 = -1/6; D = 0 -> 1/6 + 0.5 * sqrt(1e-12) (the offset that keeps d/dD finite)
     # agent 2: surrogate (1 - 3) / 2 / 3 = -1/3; D = 0.4 -> 1/3 + 0 + 10 * 0.4
     expected = torch.tensor([-0.1 + math.sqrt(0.045) + 0.09, 1 / 6 + 0.5e-6, 1 / 3 + 4.0])
     torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
-    torch.testing.assert_close(mean_kl, torch.tensor([0.045, 0.0, 0.4]))
 
 
 def test_dpo_loss_clamps_a_rounding_negative_kl_before_the_root():
-    loss, mean_kl = dpo.dpo_policy_loss(
+    loss = dpo.dpo_policy_loss(
         torch.ones(2, 1), torch.zeros(2, 1), torch.tensor([[-1e-9], [-3e-9]]), torch.ones(1), torch.ones(1)
     )
-    assert mean_kl.item() == 0.0 and torch.isfinite(loss).all()
+    assert torch.isfinite(loss).all()
     torch.testing.assert_close(loss, torch.tensor([1e-6]))  # sqrt(0 + 1e-12)
 
 
@@ -374,12 +375,15 @@ def test_beta_rule_at_and_around_the_band_edges_of_the_mamujoco_target():
     beta1 = torch.tensor([0.01, 0.01, 0.01, 0.01, 0.01, 3e-6, 8e5])
     beta2 = torch.tensor([0.04, 0.04, 0.04, 0.04, 0.04, 3e-6, 8e5])
     kl = torch.tensor([0.00151, 0.0015, 0.001, 0.001 / 1.5, 0.00066, 0.0, 1.0])
-    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, d_target=0.001, delta=1.5, omega=2.0)
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, dpo.Args(d_target=0.001, delta=1.5, omega=2.0))
     torch.testing.assert_close(new1, torch.tensor([0.02, 0.01, 0.01, 0.01, 0.005, dpo.BETA_MIN, dpo.BETA_MAX]))
     torch.testing.assert_close(new2, torch.tensor([0.08, 0.04, 0.04, 0.04, 0.02, dpo.BETA_MIN, dpo.BETA_MAX]))
     assert (dpo.BETA_MIN, dpo.BETA_MAX, dpo.KL_EPS) == (1e-6, 1e6, 1e-12)
     new1, new2 = dpo.adapt_betas(
-        torch.tensor([0.1, 0.1]), torch.tensor([1.0, 1.0]), torch.tensor([1.0, 0.0]), d_target=0.1, delta=2.0, omega=5.0
+        torch.tensor([0.1, 0.1]),
+        torch.tensor([1.0, 1.0]),
+        torch.tensor([1.0, 0.0]),
+        dpo.Args(d_target=0.1, delta=2.0, omega=5.0),
     )
     torch.testing.assert_close(new1, torch.tensor([0.5, 0.02]))
     torch.testing.assert_close(new2, torch.tensor([5.0, 0.2]))

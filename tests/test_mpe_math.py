@@ -17,20 +17,19 @@ def test_dpo_loss_matches_hand_computation_for_three_agents():
     advantages = torch.tensor([[0.6, -1.0, 2.0], [0.0, 1.0, -2.0]])
     kl = torch.tensor([[0.09, 0.0, 0.5], [0.0, 0.0, 0.3]])
     beta1, beta2 = torch.tensor([1.0, 0.5, 0.0]), torch.tensor([2.0, 0.0, 10.0])
-    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
+    loss = dpo.dpo_policy_loss(ratio, advantages, kl, beta1, beta2)
     # N = 3. agent 0: surrogate (0.6 + 0) / 2 / 3 = 0.1; D = 0.045 -> -0.1 + sqrt(0.045) + 2 * 0.045
     # agent 1: surrogate (-2 + 1) / 2 / 3 = -1/6; D = 0 -> 1/6 + 0.5 * sqrt(1e-12) (the offset that keeps d/dD finite)
     # agent 2: surrogate (1 - 3) / 2 / 3 = -1/3; D = 0.4 -> 1/3 + 0 + 10 * 0.4
     expected = torch.tensor([-0.1 + math.sqrt(0.045) + 0.09, 1 / 6 + 0.5e-6, 1 / 3 + 4.0])
     torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
-    torch.testing.assert_close(mean_kl, torch.tensor([0.045, 0.0, 0.4]))
 
 
 def test_dpo_loss_clamps_a_rounding_negative_kl_before_the_root():
-    loss, mean_kl = dpo.dpo_policy_loss(
+    loss = dpo.dpo_policy_loss(
         torch.ones(2, 1), torch.zeros(2, 1), torch.tensor([[-1e-9], [-3e-9]]), torch.ones(1), torch.ones(1)
     )
-    assert mean_kl.item() == 0.0 and torch.isfinite(loss).all()
+    assert torch.isfinite(loss).all()
     torch.testing.assert_close(loss, torch.tensor([1e-6]))  # sqrt(0 + 1e-12)
 
 
@@ -39,7 +38,7 @@ def test_beta_rule_at_and_around_the_band_edges():
     beta1 = torch.tensor([0.01, 0.01, 0.01, 0.01, 0.01, 3e-6, 8e5])
     beta2 = torch.tensor([0.04, 0.04, 0.04, 0.04, 0.04, 3e-6, 8e5])
     kl = torch.tensor([0.0151, 0.015, 0.01, 0.01 / 1.5, 0.0066, 0.0, 1.0])
-    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, d_target=0.01, delta=1.5, omega=2.0)
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, dpo.Args(d_target=0.01, delta=1.5, omega=2.0))
     torch.testing.assert_close(new1, torch.tensor([0.02, 0.01, 0.01, 0.01, 0.005, dpo.BETA_MIN, dpo.BETA_MAX]))
     torch.testing.assert_close(new2, torch.tensor([0.08, 0.04, 0.04, 0.04, 0.02, dpo.BETA_MIN, dpo.BETA_MAX]))
     assert (dpo.BETA_MIN, dpo.BETA_MAX) == (1e-6, 1e6)
@@ -47,7 +46,10 @@ def test_beta_rule_at_and_around_the_band_edges():
 
 def test_beta_rule_with_another_omega():
     new1, new2 = dpo.adapt_betas(
-        torch.tensor([0.1, 0.1]), torch.tensor([1.0, 1.0]), torch.tensor([1.0, 0.0]), d_target=0.1, delta=2.0, omega=5.0
+        torch.tensor([0.1, 0.1]),
+        torch.tensor([1.0, 1.0]),
+        torch.tensor([1.0, 0.0]),
+        dpo.Args(d_target=0.1, delta=2.0, omega=5.0),
     )
     torch.testing.assert_close(new1, torch.tensor([0.5, 0.02]))
     torch.testing.assert_close(new2, torch.tensor([5.0, 0.2]))

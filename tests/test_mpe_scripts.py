@@ -13,6 +13,7 @@ from PIL import Image
 from scripts_support import load_script, run_script, scalars
 
 from cleandpo.envs import mpe
+from cleandpo.run import check_script_args
 
 SCRIPTS = ("dpo_mpe", "ippo_mpe")
 # 2 iterations of 2 copies x 10 steps; 5-step episodes so that episodes end inside every rollout
@@ -124,7 +125,7 @@ def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tiny_run, tmp_
 def test_check_args_names_the_bad_value(script, changes, message):
     module = load_script(script)
     with pytest.raises(ValueError, match=re.escape(message)):
-        module.check_args(module.Args(**changes))
+        check_script_args(module.check_args, module.Args(**changes))
 
 
 @pytest.mark.parametrize(

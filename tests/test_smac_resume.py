@@ -24,6 +24,7 @@ import torch
 from scripts_support import load_script, run_script, scalars
 from test_smac_scripts import ITERATION, ippo_resume_runs, learned, smax_runs
 
+from cleandpo.evaluate import categorical_policy
 from cleandpo.run import RESUME_MAY_CHANGE, load_checkpoint, resume_args
 
 needs_jaxmarl = pytest.mark.skipif(importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL is not installed")
@@ -80,12 +81,12 @@ def test_evaluate_cli_reports_the_win_rate_of_a_smax_checkpoint(runs, capsys):
 
 @needs_jaxmarl
 @pytest.mark.slow
-def test_evaluation_policy_keeps_to_the_action_mask(runs):
+def test_evaluation_keeps_to_the_action_mask(runs):
     module = load_script("dpo_smac")
     checkpoint = torch.load(runs["dpo"].checkpoint, weights_only=False)
     envs = module.make_env(module.Args(**checkpoint["args"]))  # no num_envs: what cleandpo.evaluate calls
     assert envs.num_envs == 3
-    act = module.evaluation_policy(checkpoint, envs, torch.device("cpu"))
+    act = categorical_policy(module, checkpoint, envs, torch.device("cpu"))  # what cleandpo.evaluate runs
     obs, infos = envs.reset(seed=3)
     rng = np.random.default_rng(0)
     n_actions = envs.single_action_spaces["agent_0"].n

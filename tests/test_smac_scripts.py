@@ -28,6 +28,8 @@ import pytest
 import torch
 from scripts_support import ALGOS, load_script, scalars
 
+from cleandpo.run import check_script_args
+
 SCRIPTS = ("dpo_smac", "ippo_smac")
 needs_jaxmarl = pytest.mark.skipif(
     importlib.util.find_spec("jaxmarl") is None, reason="JaxMARL (SMAX) is not installed"
@@ -255,7 +257,7 @@ def test_bad_arguments_fail_before_any_work(tmp_path):
 def test_check_args_names_the_bad_value(script, changes, message):
     module = load_script(script)
     with pytest.raises(ValueError, match=re.escape(message)):
-        module.check_args(module.Args(**changes))
+        check_script_args(module.check_args, module.Args(**changes))
 
 
 @needs_jaxmarl
@@ -265,28 +267,32 @@ def test_check_args_maps_and_backends():
     with pytest.raises(
         ValueError, match=re.escape("--map-name 'MMM2' with --backend smax: map 'MMM2' is not")
     ) as error:
-        module.check_args(module.Args(map_name="MMM2", backend="smax"))
+        check_script_args(module.check_args, module.Args(map_name="MMM2", backend="smax"))
     assert "SMAX has no medivacs" in str(error.value) and "'3s5z'" in str(error.value)  # the valid maps are listed
     with pytest.raises(ValueError, match=re.escape("--backend smax: SMAX has no map 'corridor'; valid SMAX maps: [")):
-        module.check_args(module.Args(map_name="corridor", backend="smax"))
+        check_script_args(module.check_args, module.Args(map_name="corridor", backend="smax"))
     with pytest.raises(ValueError, match=re.escape("--backend auto: SMAX has no map '2s3zz'; valid SMAX maps: [")):
-        module.check_args(module.Args(map_name="2s3zz"))  # auto: no StarCraft II here, so SMAX's maps apply
+        check_script_args(
+            module.check_args, module.Args(map_name="2s3zz")
+        )  # auto: no StarCraft II here, so SMAX's maps apply
     args = module.Args(map_name="8m")
-    module.check_args(args)  # resolves --backend auto into backend_used
+    check_script_args(module.check_args, args)  # resolves --backend auto into backend_used
     assert args.backend_used == "smax"
     # a resumed run (its saved backend_used) must still resolve to the backend it trained on
-    module.check_args(module.Args(map_name="8m", backend_used="smax", resume="saved.cleandpo_model"))
+    check_script_args(module.check_args, module.Args(map_name="8m", backend_used="smax", resume="saved.cleandpo_model"))
     with pytest.raises(
         ValueError, match=re.escape("the run used backend 'sc2', but --backend auto resolves to 'smax'")
     ):
-        module.check_args(module.Args(map_name="8m", backend_used="sc2", resume="saved.cleandpo_model"))
+        check_script_args(
+            module.check_args, module.Args(map_name="8m", backend_used="sc2", resume="saved.cleandpo_model")
+        )
 
 
 def test_check_args_sc2_without_starcraft(monkeypatch, tmp_path):
     monkeypatch.setenv("SC2PATH", str(tmp_path))  # an empty folder: no StarCraft II there
     module = load_script("ippo_smac")
     with pytest.raises(ValueError, match=r"--map-name '3s5z' with --backend sc2: the sc2 backend .* cannot run here"):
-        module.check_args(module.Args(backend="sc2"))
+        check_script_args(module.check_args, module.Args(backend="sc2"))
 
 
 def test_defaults_are_the_papers_smac_settings():
@@ -407,7 +413,7 @@ def test_policy_losses_ignore_dead_samples(script):
     def loss(r: torch.Tensor, a: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         if script == "dpo_smac":
             betas = torch.full((3,), 0.5)
-            return module.dpo_policy_loss(r, a, k, alive, betas, betas)[0]
+            return module.dpo_policy_loss(r, a, k, alive, betas, betas)
         return module.ppo_policy_loss(r, a, alive, 0.2)
 
     r = ratio.clone().requires_grad_()
@@ -454,7 +460,7 @@ def test_agent_without_alive_samples_gets_no_update_and_keeps_its_betas(dpo):
     beta = torch.full((3,), 0.04)
     kl = torch.tensor([0.0, 0.0, 0.05])
     active = torch.tensor([True, False, True])
-    beta1, beta2 = dpo.adapt_betas(beta, beta, kl, active, d_target=0.02, delta=1.5, omega=2.0)
+    beta1, beta2 = dpo.adapt_betas(beta, beta, kl, active, dpo.Args(d_target=0.02, delta=1.5, omega=2.0))
     assert torch.allclose(beta1, torch.tensor([0.02, 0.04, 0.08])) and torch.equal(beta1, beta2)
 
 
@@ -482,21 +488,18 @@ def test_dpo_loss_over_alive_samples_matches_hand_computation(dpo):
     kl = torch.tensor([[0.09, 0.0, 1.0], [0.0, 7.0, 2.0], [5.0, 0.4, 3.0]])
     alive = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # agent 2 is dead throughout
     beta1, beta2 = torch.tensor([1.0, 0.5, 0.25]), torch.tensor([2.0, 10.0, 1.0])
-    loss, mean_kl = dpo.dpo_policy_loss(ratio, advantages, kl, alive, beta1, beta2)
+    loss = dpo.dpo_policy_loss(ratio, advantages, kl, alive, beta1, beta2)
     # N = 3. agent 0 (samples 0, 1): surrogate (0.6 + 0) / 2 / 3 = 0.1; D = 0.045 -> -0.1 + sqrt(0.045) + 2 * 0.045
     # agent 1 (samples 0, 2): surrogate (-2 + 4) / 2 / 3 = 1/3; D = 0.2 -> -1/3 + 0.5 * sqrt(0.2) + 10 * 0.2
     # agent 2 (none): surrogate and D are 0 -> 0.25 * sqrt(1e-12), the offset that keeps d sqrt(D)/dD finite
     expected = torch.tensor([-0.1 + math.sqrt(0.045) + 0.09, -1 / 3 + 0.5 * math.sqrt(0.2) + 2.0, 0.25e-6])
     torch.testing.assert_close(loss, expected, atol=1e-6, rtol=0)
-    torch.testing.assert_close(mean_kl, torch.tensor([0.045, 0.2, 0.0]))
 
 
 def test_dpo_loss_clamps_a_rounding_negative_kl_before_the_root(dpo):
     kl = torch.tensor([[-1e-9], [-3e-9]])
-    loss, mean_kl = dpo.dpo_policy_loss(
-        torch.ones(2, 1), torch.zeros(2, 1), kl, torch.ones(2, 1), torch.ones(1), torch.ones(1)
-    )
-    assert mean_kl.item() == 0.0 and torch.isfinite(loss).all()
+    loss = dpo.dpo_policy_loss(torch.ones(2, 1), torch.zeros(2, 1), kl, torch.ones(2, 1), torch.ones(1), torch.ones(1))
+    assert torch.isfinite(loss).all()
     torch.testing.assert_close(loss, torch.tensor([1e-6]))  # sqrt(0 + 1e-12)
 
 
@@ -507,7 +510,7 @@ def test_beta_rule_at_and_around_the_band_edges_and_for_inactive_agents(dpo):
     beta2 = torch.tensor([0.04, 0.04, 0.04, 0.04, 0.04, 1.6e-6, 8e5, 0.04, 0.04])
     kl = torch.tensor([0.0301, 0.03, 0.02, 0.02 / 1.5, 0.013, 0.0, 1.0, 0.0, 1.0])
     active = torch.tensor([True] * 7 + [False, False])
-    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, active, d_target=0.02, delta=1.5, omega=2.0)
+    new1, new2 = dpo.adapt_betas(beta1, beta2, kl, active, dpo.Args(d_target=0.02, delta=1.5, omega=2.0))
     minimum, maximum = dpo.BETA_MIN, dpo.BETA_MAX
     exact = {"rtol": 1e-6, "atol": 0.0}  # the default atol (1e-5) would not tell 0.8e-6 from BETA_MIN
     torch.testing.assert_close(
@@ -523,9 +526,7 @@ def test_beta_rule_at_and_around_the_band_edges_and_for_inactive_agents(dpo):
         torch.tensor([1.0, 1.0]),
         torch.tensor([1.0, 0.0]),
         torch.ones(2, dtype=torch.bool),
-        d_target=0.1,
-        delta=2.0,
-        omega=5.0,
+        dpo.Args(d_target=0.1, delta=2.0, omega=5.0),
     )
     torch.testing.assert_close(new1, torch.tensor([0.5, 0.02]))
     torch.testing.assert_close(new2, torch.tensor([5.0, 0.2]))
