@@ -63,6 +63,7 @@ FULL_SUITE_ONLY = (
     "test_faults.py::test_a_nan_observation_stops_training_naming_agent_entry_and_step[dpo_smac]",
     "test_faults.py::test_a_nan_observation_stops_training_naming_agent_entry_and_step[ippo_smac]",
     "test_faults.py::test_a_nan_beta_stops_training_at_the_update_that_made_it[dpo_smac]",
+    "test_faults.py::test_a_nan_beta_stops_training_at_the_next_loss[dpo_smac]",  # the same test, renamed
     "test_faults.py::test_the_last_good_checkpoint_survives_a_fault_and_resumes[ippo",
     "test_faults.py::test_the_last_good_checkpoint_survives_a_fault_and_resumes[dpo_mamujoco]",
     "test_mpe_scripts.py::test_copied_out_script_captures_video_saves_and_dpo_tracks_offline[dpo_mpe]",

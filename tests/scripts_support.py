@@ -3,11 +3,15 @@ nested env outputs exactly."""
 
 from __future__ import annotations
 
+import atexit
 import importlib.util
+import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from types import ModuleType
 
@@ -28,16 +32,109 @@ def load_script(script: str) -> ModuleType:
 def run_script(
     script: str, args: list[str], cwd: Path, copy_out: bool = False, env: dict | None = None, timeout: int = 300
 ) -> subprocess.CompletedProcess:
-    """Run a script as a user would, wandb offline; `copy_out` first copies it into `cwd`, outside the repository."""
+    """Run a script as a user would (see `run_python`), wandb offline; `copy_out` first copies it into `cwd`, outside
+    the repository."""
     path = ALGOS / f"{script}.py"
     if copy_out:
         path = Path(shutil.copy(path, cwd / path.name))
     environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
     environment.setdefault("CLEANDPO_CACHE_DIR", str(cwd / ".cleandpo_cache"))  # results cached by the game scripts
     environment.update(env or {})
-    return subprocess.run(
-        [sys.executable, str(path), *args], cwd=cwd, env=environment, capture_output=True, text=True, timeout=timeout
-    )
+    return run_python(path, args, cwd, environment, timeout)
+
+
+def run_python(
+    program: Path, args: list[str], cwd: Path, environment: dict, timeout: float = 300
+) -> subprocess.CompletedProcess:
+    """`python PROGRAM ARGS` in `cwd` with exactly `environment`, output captured as text, as subprocess.run would.
+
+    The run is a fork of a warm Python (tests/warm_python.py: the same interpreter with torch and cleandpo already
+    imported; one per set of the variables that torch reads at import, so that each run gets its own) unless
+    CLEANDPO_TEST_WARM=0, which runs a fresh `python PROGRAM` each time."""
+    command = [sys.executable, str(program), *args]
+    if os.environ.get("CLEANDPO_TEST_WARM", "1") != "0":
+        return _warm_run(command, cwd, environment, timeout)
+    return subprocess.run(command, cwd=cwd, env=environment, capture_output=True, text=True, timeout=timeout)
+
+
+def run_module(module: str, args: list[str], cwd: Path, environment: dict, timeout: float = 300):
+    """`python -m MODULE ARGS`, as `run_python` runs a program."""
+    command = [sys.executable, "-m", module, *args]
+    if os.environ.get("CLEANDPO_TEST_WARM", "1") != "0":
+        return _warm_run(command, cwd, environment, timeout)
+    return subprocess.run(command, cwd=cwd, env=environment, capture_output=True, text=True, timeout=timeout)
+
+
+# Variables that torch, OpenMP or MKL read once at import: a warm Python serves only runs that agree with it on them.
+_IMPORT_TIME_VARIABLES = ("TORCH", "PYTORCH", "OMP_", "MKL_", "KMP_", "CUDA", "LD_", "PYTHON")
+_WARM: dict[tuple, subprocess.Popen] = {}
+
+
+def _import_time_variables(environment: dict) -> tuple:
+    return tuple(sorted((k, v) for k, v in environment.items() if k.startswith(_IMPORT_TIME_VARIABLES)))
+
+
+def _warm_python(environment: dict) -> subprocess.Popen:
+    key = _import_time_variables(environment)
+    server = _WARM.get(key)
+    if server is None or server.poll() is not None:
+        server_env = {k: v for k, v in os.environ.items() if not k.startswith(_IMPORT_TIME_VARIABLES)}
+        server_env.update(key)
+        server = subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("warm_python.py"))],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=server_env,
+            text=True,
+        )
+        assert json.loads(server.stdout.readline()) == {"ready": True}, "the warm Python did not start"
+        _WARM[key] = server
+        atexit.register(server.kill)
+    return server
+
+
+def _warm_run(command: list[str], cwd: Path, environment: dict, timeout: float) -> subprocess.CompletedProcess:
+    server = _warm_python(environment)
+    with tempfile.TemporaryDirectory(prefix="cleandpo-run-") as folder:
+        out, err = Path(folder, "stdout"), Path(folder, "stderr")
+        if command[1] == "-m":
+            request = {"module": command[2], "args": command[3:], "cwd": str(cwd), "env": environment}
+        else:
+            request = {"script": command[1], "args": command[2:], "cwd": str(cwd), "env": environment}
+        server.stdin.write(json.dumps({**request, "stdout": str(out), "stderr": str(err)}) + "\n")
+        server.stdin.flush()
+        pid = json.loads(server.stdout.readline())["pid"]
+        timer = _Timer(timeout, pid)
+        try:
+            returncode = json.loads(server.stdout.readline())["returncode"]
+        finally:
+            timer.cancel()
+        stdout, stderr = out.read_text(), err.read_text()
+    if timer.fired:
+        raise subprocess.TimeoutExpired(command, timeout, stdout, stderr)
+    return subprocess.CompletedProcess(command, returncode, stdout, stderr)
+
+
+class _Timer:
+    """Kills the run's process group after `timeout` seconds, as subprocess.run's timeout would kill the run."""
+
+    def __init__(self, timeout: float, pid: int) -> None:
+        import threading
+
+        self.fired = False
+        self._timer = threading.Timer(timeout, self._kill, args=(pid,))
+        self._timer.daemon = True
+        self._timer.start()
+
+    def _kill(self, pid: int) -> None:
+        self.fired = True
+        try:
+            os.killpg(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    def cancel(self) -> None:
+        self._timer.cancel()
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

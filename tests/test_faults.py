@@ -7,12 +7,11 @@ from __future__ import annotations
 import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from scripts_support import ALGOS, run_script
+from scripts_support import ALGOS, run_python, run_script
 
 INJECTOR = Path(__file__).with_name("fault_injection.py")
 SHORT = ["--num-envs", "2", "--num-steps", "5", "--total-timesteps", "50"]  # 5 iterations of 10 joint steps
@@ -35,8 +34,7 @@ SMAX_SLOW = {"dpo_smac", "ippo_smac"}  # 20 s of JIT compile each: only where th
 def inject(fault: str, at_call: int, script: str, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
     environment.setdefault("CLEANDPO_CACHE_DIR", str(cwd / ".cleandpo_cache"))
-    command = [sys.executable, str(INJECTOR), fault, str(at_call), str(ALGOS / f"{script}.py"), *args]
-    return subprocess.run(command, cwd=cwd, env=environment, capture_output=True, text=True, timeout=300)
+    return run_python(INJECTOR, [fault, str(at_call), str(ALGOS / f"{script}.py"), *args], cwd, environment)
 
 
 def assert_stopped(result: subprocess.CompletedProcess, pattern: str) -> None:

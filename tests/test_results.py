@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts_support import run_module
 from torch.utils.tensorboard import SummaryWriter
 
 from cleandpo import benchmark, results
@@ -20,9 +21,7 @@ DPO = ROOT / "algos" / "dpo_stochastic_game.py"
 
 
 def tool(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "cleandpo.results", *args], cwd=cwd, capture_output=True, text=True, timeout=300
-    )
+    return run_module("cleandpo.results", list(args), cwd, dict(os.environ))
 
 
 def test_thinning_bounds_rows_and_keeps_sparse_scalars(tmp_path):

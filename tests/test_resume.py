@@ -2,11 +2,11 @@
 
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from scripts_support import run_python
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ALGOS = Path(__file__).resolve().parents[1] / "algos"
@@ -28,15 +28,7 @@ MPE_RUN = [
 
 
 def run(script: str, args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    environment = {**os.environ, "WANDB_MODE": "disabled"}
-    return subprocess.run(
-        [sys.executable, str(ALGOS / f"{script}.py"), *args],
-        cwd=cwd,
-        env=environment,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    return run_python(ALGOS / f"{script}.py", args, cwd, {**os.environ, "WANDB_MODE": "disabled"})
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

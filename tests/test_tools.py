@@ -6,11 +6,11 @@ import itertools
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts_support import run_module, run_python
 
 from cleandpo import benchmark, plot
 
@@ -66,14 +66,7 @@ def test_expand_rejects_bad_entries(algos, message, tmp_path):
 
 
 def run_tool(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", module, *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "WANDB_MODE": "disabled"},
-    )
+    return run_module(module, list(args), cwd, {**os.environ, "WANDB_MODE": "disabled"}, timeout=600)
 
 
 def test_dry_run_prints_the_commands(tmp_path):
@@ -261,13 +254,7 @@ def test_evaluate_a_real_checkpoint(script, tmp_path):
         "dpo_stochastic_game": ["--num-steps", "5", "--total-timesteps", "200"],
         "iql_stochastic_game": ["--total-timesteps", "400", "--learning-starts", "100", "--eval-frequency", "100"],
     }
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / f"{script}.py"), *tiny, *budget[script]],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run_python(ROOT / "algos" / f"{script}.py", [*tiny, *budget[script]], tmp_path, dict(os.environ))
     assert result.returncode == 0, result.stderr[-3000:]
     (checkpoint,) = tmp_path.glob("runs/*/*.cleandpo_model")
     for greedy in (True, False):

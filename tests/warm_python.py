@@ -1,0 +1,124 @@
+"""A warm Python for the tests' script runs: torch, tensorboard and cleandpo imported once, then one fork per run.
+
+Importing torch and its compiler stack (which `torch.optim.Adam` pulls in, compiled or not) costs 3 to 4 s of the 5 s
+that a tiny training run takes on the 2-core machine, in every one of the fast tier's ~100 script runs. This server
+pays it once per test session: for each run it forks, and the child becomes the script run exactly as
+`python SCRIPT ARGS` would run it (its own working directory, environment, argv, sys.path[0], stdout and stderr
+files, `__main__`, exit status, the interpreter's handling of SystemExit, uncaught exceptions and Ctrl-C, atexit).
+Nothing is mocked: it is the real script in a real process; only the imports are already done. What a fork shares
+with its siblings and a fresh interpreter would not: the string hash seed (each run's own seeds are its own) and the
+modules already imported (a script's own imports still run in it; scripts import nothing from each other).
+
+Protocol: one JSON line per request on stdin ({"script" or "module", "args", "cwd", "env", "stdout", "stderr"});
+the server answers {"pid"} at once, then {"returncode"} (negative: killed by that signal) when the child ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+
+PRELOAD = (
+    "numpy",
+    "torch",
+    "torch.nn",
+    "torch.optim",
+    "torch._dynamo",
+    "torch.utils.tensorboard",
+    "tensorboard.backend.event_processing.event_accumulator",
+    "tyro",
+    "cleandpo.run",
+    "cleandpo.vector",
+    "cleandpo.envs.stochastic_game",
+)
+
+
+def exit_code(error: SystemExit) -> int:
+    """What the interpreter does with an uncaught SystemExit."""
+    code = error.code
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code & 0xFF
+    print(code, file=sys.stderr)
+    return 1
+
+
+def child(request: dict) -> None:
+    import atexit
+    import runpy
+    import threading
+    import traceback
+
+    os.setpgid(0, 0)  # its own process group, so that a timeout can kill whatever it starts
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # as the interpreter sets it at startup
+    os.chdir(request["cwd"])
+    os.environ.clear()
+    os.environ.update(request["env"])
+    null = os.open(os.devnull, os.O_RDONLY)
+    out = os.open(request["stdout"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    err = os.open(request["stderr"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    for fd, target in ((null, 0), (out, 1), (err, 2)):
+        os.dup2(fd, target)
+        os.close(fd)
+    sys.stdin = sys.__stdin__ = open(0, encoding="utf-8", closefd=False)
+    sys.stdout = sys.__stdout__ = open(1, "w", encoding="utf-8", closefd=False)
+    sys.stderr = sys.__stderr__ = open(2, "w", encoding="utf-8", errors="backslashreplace", buffering=1)
+    code = 0
+    interrupted = False
+    try:
+        if "module" in request:  # python -m MODULE: argv[0] becomes the module's file, sys.path[0] the cwd
+            sys.argv = ["-m", *request["args"]]
+            sys.path[0] = os.getcwd()
+            runpy.run_module(request["module"], run_name="__main__", alter_sys=True)
+        else:
+            script = os.path.abspath(request["script"])
+            sys.argv = [request["script"], *request["args"]]
+            sys.path[0] = os.path.dirname(script)
+            runpy.run_path(script, run_name="__main__")
+    except SystemExit as error:
+        code = exit_code(error)
+    except KeyboardInterrupt:
+        traceback.print_exc()
+        interrupted = True
+    except BaseException:
+        sys.excepthook(*sys.exc_info())
+        code = 1
+    try:
+        threading._shutdown()
+        atexit._run_exitfuncs()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        if interrupted:  # the interpreter ends an uncaught Ctrl-C by SIGINT itself
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
+        os._exit(code)
+
+
+def main() -> None:
+    for module in PRELOAD:
+        __import__(module)
+    replies = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)  # nothing the server imports may write into the protocol
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # pytest's Ctrl-C reaches the runs, not the server
+    print(json.dumps({"ready": True}), file=replies)
+    for line in sys.stdin:
+        request = json.loads(line)
+        sys.stdout.flush(), sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:
+            try:
+                child(request)
+            finally:
+                os._exit(70)  # only if the child's own setup failed: the run never started
+        print(json.dumps({"pid": pid}), file=replies)
+        _, status = os.waitpid(pid, 0)
+        print(json.dumps({"returncode": os.waitstatus_to_exitcode(status)}), file=replies)
+
+
+if __name__ == "__main__":
+    main()
