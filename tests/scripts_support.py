@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -57,6 +58,15 @@ def run_python(
     return subprocess.run(command, cwd=cwd, env=environment, capture_output=True, text=True, timeout=timeout)
 
 
+def start_python(program: Path, args: list[str], cwd: Path, environment: dict) -> WarmRun | subprocess.Popen:
+    """`run_python` in the background: a run with Popen's args, returncode, poll, communicate and kill; text output."""
+    command = [sys.executable, str(program), *args]
+    if os.environ.get("CLEANDPO_TEST_WARM", "1") != "0":
+        return WarmRun(command, cwd, environment)
+    pipe = subprocess.PIPE
+    return subprocess.Popen(command, cwd=cwd, env=environment, stdout=pipe, stderr=pipe, text=True)
+
+
 def run_module(module: str, args: list[str], cwd: Path, environment: dict, timeout: float = 300):
     """`python -m MODULE ARGS`, as `run_python` runs a program."""
     command = [sys.executable, "-m", module, *args]
@@ -94,47 +104,70 @@ def _warm_python(environment: dict) -> subprocess.Popen:
 
 
 def _warm_run(command: list[str], cwd: Path, environment: dict, timeout: float) -> subprocess.CompletedProcess:
-    server = _warm_python(environment)
-    with tempfile.TemporaryDirectory(prefix="cleandpo-run-") as folder:
-        out, err = Path(folder, "stdout"), Path(folder, "stderr")
+    run = WarmRun(command, cwd, environment)
+    stdout, stderr = run.communicate(timeout)
+    return subprocess.CompletedProcess(command, run.returncode, stdout, stderr)
+
+
+class WarmRun:
+    """A run forked from the warm Python, going on in the background: the part of subprocess.Popen's interface the
+    tests use (args, returncode, poll, communicate with a timeout that kills the run, kill); text output."""
+
+    def __init__(self, command: list[str], cwd: Path, environment: dict) -> None:
+        server = _warm_python(environment)
+        self.args, self.returncode = command, None
+        self._folder = Path(tempfile.mkdtemp(prefix="cleandpo-run-"))
+        self._result = self._folder / "result"
         if command[1] == "-m":
-            request = {"module": command[2], "args": command[3:], "cwd": str(cwd), "env": environment}
+            request = {"module": command[2], "args": command[3:]}
         else:
-            request = {"script": command[1], "args": command[2:], "cwd": str(cwd), "env": environment}
-        server.stdin.write(json.dumps({**request, "stdout": str(out), "stderr": str(err)}) + "\n")
+            request = {"script": command[1], "args": command[2:]}
+        request |= {"cwd": str(cwd), "env": environment, "result": str(self._result)}
+        request |= {"stdout": str(self._folder / "stdout"), "stderr": str(self._folder / "stderr")}
+        server.stdin.write(json.dumps(request) + "\n")
         server.stdin.flush()
-        pid = json.loads(server.stdout.readline())["pid"]
-        timer = _Timer(timeout, pid)
+        self.pid = json.loads(server.stdout.readline())["pid"]
+
+    def poll(self) -> int | None:
+        if self.returncode is None and self._result.exists():
+            self.returncode = json.loads(self._result.read_text())["returncode"]
+        elif self.returncode is None and not _alive(self.pid):
+            if self._result.exists():  # it ended between the two looks
+                return self.poll()
+            self.returncode = -signal.SIGKILL  # its supervisor was killed with it
+        return self.returncode
+
+    def kill(self) -> None:
         try:
-            returncode = json.loads(server.stdout.readline())["returncode"]
-        finally:
-            timer.cancel()
-        stdout, stderr = out.read_text(), err.read_text()
-    if timer.fired:
-        raise subprocess.TimeoutExpired(command, timeout, stdout, stderr)
-    return subprocess.CompletedProcess(command, returncode, stdout, stderr)
-
-
-class _Timer:
-    """Kills the run's process group after `timeout` seconds, as subprocess.run's timeout would kill the run."""
-
-    def __init__(self, timeout: float, pid: int) -> None:
-        import threading
-
-        self.fired = False
-        self._timer = threading.Timer(timeout, self._kill, args=(pid,))
-        self._timer.daemon = True
-        self._timer.start()
-
-    def _kill(self, pid: int) -> None:
-        self.fired = True
-        try:
-            os.killpg(pid, signal.SIGKILL)
+            os.killpg(self.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
 
-    def cancel(self) -> None:
-        self._timer.cancel()
+    def communicate(self, timeout: float | None = None) -> tuple[str, str]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                self.kill()
+                while _alive(self.pid):
+                    time.sleep(0.01)
+                raise subprocess.TimeoutExpired(self.args, timeout, *self._output())
+            time.sleep(0.02)
+        return self._output()
+
+    def _output(self) -> tuple[str, str]:
+        files = (self._folder / "stdout", self._folder / "stderr")
+        return tuple(file.read_text() if file.exists() else "" for file in files)
+
+    def __del__(self) -> None:
+        shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:

@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ import pytest
 import torch
 import torch.nn as nn
 from PIL import Image
-from scripts_support import ALGOS, load_script, scalars
+from scripts_support import ALGOS, WarmRun, load_script, run_module, scalars, start_python
 
 from cleandpo.run import check_script_args
 
@@ -44,16 +43,13 @@ EXPECTED_TAGS = {"dpo_mamujoco": COMMON_TAGS | PER_AGENT_DPO_TAGS, "ippo_mamujoc
 TIMING_TAGS = ("charts/SPS", "perf/rollout_seconds", "perf/update_seconds")
 
 
-def start_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> subprocess.Popen:
+def start_script(script: str, args: list[str], cwd: Path, copy_out: bool = False) -> WarmRun | subprocess.Popen:
     """Start a script as a user would; `copy_out` first copies it into `cwd`, outside the repository."""
     path = ALGOS / f"{script}.py"
     if copy_out:
         path = Path(shutil.copy(path, cwd / path.name))
     environment = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(cwd), "WANDB_SILENT": "true"}
-    command = [sys.executable, str(path), *args]
-    return subprocess.Popen(
-        command, cwd=cwd, env=environment, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    return start_python(path, args, cwd, environment)
 
 
 def finish(process: subprocess.Popen) -> subprocess.CompletedProcess:
@@ -159,13 +155,7 @@ def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_
     assert (obs_rms["var"][~padding] > 1e-5).all()
 
     # the checkpoint evaluates from the command line, the script found by its name beside the installed package
-    result = subprocess.run(
-        [sys.executable, "-m", "cleandpo.evaluate", str(model), "--episodes", "3"],
-        cwd=folder,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = run_module("cleandpo.evaluate", [str(model), "--episodes", "3"], folder, dict(os.environ))
     assert result.returncode == 0, result.stderr[-3000:]
     assert "3 greedy episodes" in result.stdout, result.stdout
 

@@ -9,8 +9,9 @@ Nothing is mocked: it is the real script in a real process; only the imports are
 with its siblings and a fresh interpreter would not: the string hash seed (each run's own seeds are its own) and the
 modules already imported (a script's own imports still run in it; scripts import nothing from each other).
 
-Protocol: one JSON line per request on stdin ({"script" or "module", "args", "cwd", "env", "stdout", "stderr"});
-the server answers {"pid"} at once, then {"returncode"} (negative: killed by that signal) when the child ends.
+Protocol: one JSON line per request on stdin ({"script" or "module", "args", "cwd", "env", "stdout", "stderr",
+"result"}); the server answers {"pid"} (the run's process group) at once, and the run's supervisor writes
+{"returncode"} (negative: killed by that signal) into the "result" file when the run ends.
 """
 
 from __future__ import annotations
@@ -52,7 +53,6 @@ def child(request: dict) -> None:
     import threading
     import traceback
 
-    os.setpgid(0, 0)  # its own process group, so that a timeout can kill whatever it starts
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # as the interpreter sets it at startup
     os.chdir(request["cwd"])
@@ -99,12 +99,31 @@ def child(request: dict) -> None:
         os._exit(code)
 
 
+def supervise(request: dict) -> None:
+    """The run's parent: its own process group (a timeout kills both), then the run's exit status, written to the
+    request's "result" file once the run ends (so that runs may go on side by side)."""
+    os.setpgid(0, 0)
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+    pid = os.fork()
+    if pid == 0:
+        try:
+            child(request)
+        finally:
+            os._exit(70)  # only if the child's own setup failed: the run never started
+    _, status = os.waitpid(pid, 0)
+    partial = request["result"] + ".partial"
+    with open(partial, "w") as file:
+        json.dump({"returncode": os.waitstatus_to_exitcode(status)}, file)
+    os.rename(partial, request["result"])
+
+
 def main() -> None:
     for module in PRELOAD:
         __import__(module)
     replies = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # nothing the server imports may write into the protocol
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # pytest's Ctrl-C reaches the runs, not the server
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the supervisors are reaped as they end
     print(json.dumps({"ready": True}), file=replies)
     for line in sys.stdin:
         request = json.loads(line)
@@ -112,12 +131,10 @@ def main() -> None:
         pid = os.fork()
         if pid == 0:
             try:
-                child(request)
+                supervise(request)
             finally:
-                os._exit(70)  # only if the child's own setup failed: the run never started
+                os._exit(0)
         print(json.dumps({"pid": pid}), file=replies)
-        _, status = os.waitpid(pid, 0)
-        print(json.dumps({"returncode": os.waitstatus_to_exitcode(status)}), file=replies)
 
 
 if __name__ == "__main__":
