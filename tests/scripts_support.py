@@ -49,8 +49,8 @@ def run_python(
 ) -> subprocess.CompletedProcess:
     """`python PROGRAM ARGS` in `cwd` with exactly `environment`, output captured as text, as subprocess.run would.
 
-    The run is a fork of a warm Python (tests/warm_python.py: the same interpreter with torch and cleandpo already
-    imported; one per set of the variables that torch reads at import, so that each run gets its own) unless
+    The run is a fork of a warm Python (tests/warm_python.py: the same interpreter with torch and the other
+    third-party modules already imported; one per set of the variables that torch reads at import) unless
     CLEANDPO_TEST_WARM=0, which runs a fresh `python PROGRAM` each time."""
     command = [sys.executable, str(program), *args]
     if os.environ.get("CLEANDPO_TEST_WARM", "1") != "0":

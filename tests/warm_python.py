@@ -1,13 +1,13 @@
-"""A warm Python for the tests' script runs: torch, tensorboard and cleandpo imported once, then one fork per run.
+"""A warm Python for the tests' script runs: torch, tensorboard, gymnasium imported once, then one fork per run.
 
 Importing torch and its compiler stack (which `torch.optim.Adam` pulls in, compiled or not) costs 3 to 4 s of the 5 s
 that a tiny training run takes on the 2-core machine, in every one of the fast tier's ~100 script runs. This server
 pays it once per test session: for each run it forks, and the child becomes the script run exactly as
 `python SCRIPT ARGS` would run it (its own working directory, environment, argv, sys.path[0], stdout and stderr
 files, `__main__`, exit status, the interpreter's handling of SystemExit, uncaught exceptions and Ctrl-C, atexit).
-Nothing is mocked: it is the real script in a real process; only the imports are already done. What a fork shares
-with its siblings and a fresh interpreter would not: the string hash seed (each run's own seeds are its own) and the
-modules already imported (a script's own imports still run in it; scripts import nothing from each other).
+Nothing is mocked: it is the real script in a real process; only the third-party imports are already done. What a
+fork shares with its siblings and a fresh interpreter would not: the string hash seed (each run's own seeds are its
+own) and those third-party modules, as imported when the session's first run started.
 
 Protocol: one JSON line per request on stdin ({"script" or "module", "args", "cwd", "env", "stdout", "stderr",
 "result"}); the server answers {"pid"} (the run's process group) at once, and the run's supervisor writes
@@ -16,11 +16,15 @@ Protocol: one JSON line per request on stdin ({"script" or "module", "args", "cw
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
 import sys
 
+# Third-party modules only: the project's own (cleandpo, the scripts, tests/fault_injection.py) are imported by each
+# run (0.02 s once these are in), so that a run sees the sources as they are when it starts, as a fresh `python` would,
+# even while someone edits them during a test session.
 PRELOAD = (
     "numpy",
     "torch",
@@ -30,9 +34,8 @@ PRELOAD = (
     "torch.utils.tensorboard",
     "tensorboard.backend.event_processing.event_accumulator",
     "tyro",
-    "cleandpo.run",
-    "cleandpo.vector",
-    "cleandpo.envs.stochastic_game",
+    "gymnasium",
+    "pettingzoo",
 )
 
 
@@ -65,8 +68,13 @@ def child(request: dict) -> None:
         os.dup2(fd, target)
         os.close(fd)
     sys.stdin = sys.__stdin__ = open(0, encoding="utf-8", closefd=False)
-    sys.stdout = sys.__stdout__ = open(1, "w", encoding="utf-8", closefd=False)
-    sys.stderr = sys.__stderr__ = open(2, "w", encoding="utf-8", errors="backslashreplace", buffering=1)
+    if os.environ.get("PYTHONUNBUFFERED"):  # as the interpreter sets its streams up
+        sys.stdout = sys.__stdout__ = io.TextIOWrapper(open(1, "wb", 0, closefd=False), "utf-8", write_through=True)
+        stderr = io.TextIOWrapper(open(2, "wb", 0, closefd=False), "utf-8", "backslashreplace", write_through=True)
+    else:
+        sys.stdout = sys.__stdout__ = open(1, "w", encoding="utf-8", closefd=False)
+        stderr = open(2, "w", encoding="utf-8", errors="backslashreplace", buffering=1)
+    sys.stderr = sys.__stderr__ = stderr
     code = 0
     interrupted = False
     try:
@@ -108,8 +116,12 @@ def supervise(request: dict) -> None:
     if pid == 0:
         try:
             child(request)
+        except BaseException:  # only if the child's own setup failed: the run never started
+            import traceback
+
+            traceback.print_exc()
         finally:
-            os._exit(70)  # only if the child's own setup failed: the run never started
+            os._exit(70)
     _, status = os.waitpid(pid, 0)
     partial = request["result"] + ".partial"
     with open(partial, "w") as file:
@@ -120,6 +132,8 @@ def supervise(request: dict) -> None:
 def main() -> None:
     for module in PRELOAD:
         __import__(module)
+    own = sorted(name for name in sys.modules if name.split(".")[0] == "cleandpo")
+    assert not own, f"the warm Python must not hold the project's own modules: {own}"
     replies = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # nothing the server imports may write into the protocol
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # pytest's Ctrl-C reaches the runs, not the server
