@@ -442,8 +442,7 @@ if __name__ == "__main__":
                 has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
                 step_agents(optimizer, actor_params + critic_params, has_samples)
 
-        # DPO: adapt each agent's betas from its measured KL(pi_old || pi_new) over its alive samples of the batch
-        with torch.no_grad():
+        with torch.no_grad():  # DPO: each agent's betas follow its KL(pi_old || pi_new) over its alive samples
             batch_kl = masked_categorical_kl(b_logprobs, agents.get_logprobs(b_obs, b_masks), b_masks)
             iteration_kl = masked_mean(batch_kl, b_alives)
         active = b_alives.sum(0) > 0
@@ -477,7 +476,7 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"episodic_return={mean_return:.3f} win_rate={win_rate:.2f} eval_win_rate={eval_win_rate:.2f} "
-                f"kl={iteration_kl.mean().item():.4f} beta1={beta1.mean().item():.3g}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 

@@ -204,24 +204,6 @@ def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tens
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
-def evaluation_policy(checkpoint: dict, envs: VectorEnv, device: torch.device):
-    """The saved agents as `act(obs, infos, greedy) -> actions` (the mean action when greedy), for cleandpo.evaluate."""
-    obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in envs.agents]
-    action_sizes = [envs.single_action_spaces[a].shape[0] for a in envs.agents]
-    agents = Agents(obs_sizes, action_sizes, checkpoint["args"]["hidden_size"]).to(device)
-    agents.load_state_dict(checkpoint["agents"])
-
-    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        raw = padded_obs(obs, envs.agents, max(obs_sizes))
-        x = torch.as_tensor(normalize(raw, checkpoint["obs_rms"]["mean"], checkpoint["obs_rms"]["var"]), device=device)
-        with torch.no_grad():
-            mean, logstd = agents.get_mean_logstd(x)
-            action = (mean if greedy else mean + logstd.exp() * torch.randn_like(mean)).cpu().numpy()
-        return {a: action[:, i, : action_sizes[i]] for i, a in enumerate(envs.agents)}
-
-    return act
-
-
 if __name__ == "__main__":
     run = Run(Args, check_args, __file__)  # command line, --resume, checks, seeding
     args = run.args
@@ -425,7 +407,7 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"episodic_return={mean_return:.2f} episodic_length={mean_length:.0f} "
-                f"approx_kl={approx_kl.item():.5f}",
+                f"kl={mb_kl.mean().item():.5f}",
                 flush=True,
             )
 

@@ -61,6 +61,7 @@ class Args(ExperimentArgs):
     """width of the two hidden layers of every actor and critic"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient"""
+
     # to be filled in runtime
     batch_size: int = 0
     """the batch size per agent (computed in runtime)"""
@@ -444,7 +445,7 @@ if __name__ == "__main__":
             print(
                 f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
                 f"episodic_return={mean_return:.3f} win_rate={win_rate:.2f} eval_win_rate={eval_win_rate:.2f} "
-                f"approx_kl={approx_kl.item():.4f}",
+                f"kl={mb_kl.mean().item():.4f}",
                 flush=True,
             )
 

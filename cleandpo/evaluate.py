@@ -1,11 +1,12 @@
 """Evaluate a saved checkpoint: ``python -m cleandpo.evaluate CHECKPOINT --episodes 32 [--stochastic] [--video]``.
 
 The checkpoint names the script that wrote it (a file name such as ``dpo_mpe.py``), found in the ``algos/`` folder of
-the repository cleandpo is installed from, in the current folder or its ``algos/``, or given with ``--script``; its
-own `make_env(args)` and `evaluation_policy(checkpoint, envs, device)` (or, for scripts with categorical policies,
-its `Agents`) rebuild the environment and the agents, so evaluation runs exactly the code that trained. Prints the
-mean team return with a 95% confidence interval, the success or win rate where the task reports one, and, on the
-stochastic game, the exact return of the policy. ``--video`` saves copy 0's episodes as a GIF (tasks that render).
+the repository cleandpo is installed from, in the current folder or its ``algos/``, or given with ``--script``; its own
+`make_env(args)` and its `Agents` (categorical policies, masked by ``infos["action_mask"]`` where the env gives one, or
+diagonal Gaussians), or its own `evaluation_policy(checkpoint, envs, device)`, rebuild the environment and the agents,
+so evaluation runs exactly the code that trained. Prints the mean team return with a 95% confidence interval, the
+success or win rate where the task reports one, and, on the stochastic game, the exact return of the policy. ``--video``
+saves copy 0's episodes as a GIF (tasks that render).
 """
 
 from __future__ import annotations
@@ -84,6 +85,29 @@ def categorical_policy(module: ModuleType, checkpoint: dict, envs, device) -> Ca
     return act
 
 
+def gaussian_policy(module: ModuleType, checkpoint: dict, envs, device) -> Callable:
+    """The saved agents of a script with diagonal-Gaussian policies (the MaMuJoCo scripts: `Agents(obs_sizes,
+    action_sizes, hidden)` with `get_mean_logstd`, observations zero-padded by its `padded_obs` and normalised by its
+    `normalize` with the checkpoint's `obs_rms`) as `act(obs, infos, greedy) -> actions` (greedy: the mean action)."""
+    import torch
+
+    obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in envs.agents]
+    action_sizes = [envs.single_action_spaces[a].shape[0] for a in envs.agents]
+    agents = module.Agents(obs_sizes, action_sizes, checkpoint["args"]["hidden_size"]).to(device)
+    agents.load_state_dict(checkpoint["agents"])
+    statistics = checkpoint["obs_rms"]
+
+    def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
+        raw = module.padded_obs(obs, envs.agents, max(obs_sizes))
+        x = torch.as_tensor(module.normalize(raw, statistics["mean"], statistics["var"]), device=device)
+        with torch.no_grad():
+            mean, logstd = agents.get_mean_logstd(x)
+            action = (mean if greedy else mean + logstd.exp() * torch.randn_like(mean)).cpu().numpy()
+        return {a: action[:, i, : action_sizes[i]] for i, a in enumerate(envs.agents)}
+
+    return act
+
+
 def confidence_interval(values: np.ndarray, confidence_z: float = 1.96) -> tuple[float, float]:
     """Normal-approximation 95% interval of the mean."""
     half = confidence_z * values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
@@ -118,10 +142,12 @@ def evaluate(
         args.capture_video = True
     envs = module.make_env(args)
     device = torch.device("cpu")
-    if hasattr(module, "evaluation_policy"):
+    if hasattr(module, "evaluation_policy"):  # a script's own way, for policies the two below do not cover
         act = module.evaluation_policy(checkpoint, envs, device)
-    else:
+    elif hasattr(envs.single_action_spaces[envs.agents[0]], "n"):
         act = categorical_policy(module, checkpoint, envs, device)
+    else:
+        act = gaussian_policy(module, checkpoint, envs, device)
     torch.manual_seed(seed)
     obs, infos = envs.reset(seed=seed)
     returns, rates, frames = [], {}, []

@@ -71,7 +71,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-CHECKPOINT_FORMAT = 1  # bump when the layout of what `Run.save` adds changes incompatibly
+# bump when the layout of a checkpoint changes incompatibly; 2 (2026-12-17): one Adam optimizer per script (`optimizer`)
+# where format 1 had `actor_optimizer` and `critic_optimizer`, and SMAC's env states always as `envs` {train, eval}
+CHECKPOINT_FORMAT = 2
 # options a resumed run may change: they decide how long the run goes on, how often it reports or saves, where it is
 # tracked and how many threads compute it, never what it computes
 RESUME_MAY_CHANGE = (
@@ -327,7 +329,13 @@ def load_checkpoint(path: str, script: str, finite: Iterable[str] | None = None)
     if not isinstance(checkpoint, dict) or checkpoint.get("script") != script:
         found = checkpoint.get("script") if isinstance(checkpoint, dict) else type(checkpoint).__name__
         raise ValueError(f"--resume {path!r} is a checkpoint of {found!r}, not of {script!r}")
-    version = checkpoint.get("format", 0)  # format 0: the scripts before this module, the same layout without hashes
+    version = checkpoint.get("format", 0)  # format 0: the scripts before this module
+    if version < CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"--resume {path!r} has checkpoint format {version}, from before the scripts kept one Adam optimizer "
+            f"(format {CHECKPOINT_FORMAT}, 2026-12-17): this cleandpo cannot resume it (python -m cleandpo.evaluate "
+            "still plays it); start a new run"
+        )
     if version > CHECKPOINT_FORMAT:
         raise ValueError(
             f"--resume {path!r} has checkpoint format {version}, newer than this cleandpo reads ({CHECKPOINT_FORMAT})"
@@ -344,11 +352,14 @@ def load_checkpoint(path: str, script: str, finite: Iterable[str] | None = None)
 def saved_args(checkpoint: dict, args_class: type[A], given: dict[str, Any] | None = None, path: str = "") -> A:
     """The checkpoint's Args, refusing (one line, naming the options) a checkpoint from a script with other options.
 
-    `given` holds options typed on the command line: they may supply an option the checkpoint predates.
+    `given` holds options typed on the command line: they may supply an option the checkpoint predates. An option the
+    checkpoint predates that never changes what a run computes (RESUME_MAY_CHANGE, e.g. `--compile`) takes its default.
     """
     given = given or {}
     saved = dict(checkpoint["args"])
     fields = {field.name for field in dataclasses.fields(args_class)}
+    defaults = {f.name: f.default for f in dataclasses.fields(args_class) if f.default is not dataclasses.MISSING}
+    given = {**{n: defaults[n] for n in RESUME_MAY_CHANGE if n in fields - set(saved) and n in defaults}, **given}
     unknown = sorted(set(saved) - fields)
     if unknown:
         listed = ", ".join(f"{option(n)}={saved[n]!r}" for n in unknown)

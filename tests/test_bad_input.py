@@ -178,6 +178,7 @@ TRIGGERS = {
     "resume-extra-option": lambda tmp: resumed("dpo_mpe", {}, {"old_option": 3}),
     "resume-missing-option": lambda tmp: resumed("dpo_mpe", {}, removed="hidden_size"),
     "checkpoint-format": lambda tmp: checkpoint_of(tmp, {"script": "dpo_stochastic_game.py", "format": 99}),
+    "checkpoint-format-old": lambda tmp: checkpoint_of(tmp, {"script": "dpo_stochastic_game.py", "format": 1}),
     "game-file-changed": lambda tmp: changed_game_file(tmp),
     "buffer-size": lambda tmp: script_args("iql_stochastic_game", buffer_size=8),
     "evaluate-script": lambda tmp: evaluate.load_script({"script": "no_such_script.py"}, None),

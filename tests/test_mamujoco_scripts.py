@@ -140,7 +140,7 @@ def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_
     (model,) = folder.glob("runs/*/*.cleandpo_model")
     checkpoint = torch.load(model, weights_only=False)
     assert checkpoint["global_step"] == 64 and checkpoint["args"]["agent_conf"] == "3x2"
-    assert checkpoint["script"] == f"{script}.py" and checkpoint["format"] == 1
+    assert checkpoint["script"] == f"{script}.py" and checkpoint["format"] == 2
     # HalfCheetah 3x2 at obsk 2 observes 12, 13 and 11 numbers (docs/envs/mamujoco.md); 2 actions each
     agents = load_script(script).Agents([12, 13, 11], [2, 2, 2], hidden=128)
     agents.load_state_dict(checkpoint["agents"])

@@ -153,7 +153,7 @@ def test_resume_refuses_a_newer_checkpoint_format(saved_run, tmp_path):
     content["format"] = 99
     torch.save(content, checkpoint)
     line = one_error_line(run_script("dpo_mpe", ["--resume", str(checkpoint), "--total-timesteps", "80"], cwd))
-    assert "has checkpoint format 99, newer than this cleandpo reads (1)" in line
+    assert "has checkpoint format 99, newer than this cleandpo reads (2)" in line
 
 
 # --- the run folder -------------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import pytest
 import torch
 from scripts_support import ALGOS, load_script, scalars
 
-from cleandpo.run import Run
+from cleandpo.run import Run, saved_args
 
 TINY = ["--num-envs", "2", "--num-steps", "10", "--episode-length", "5", "--update-epochs", "2"]
 
@@ -92,3 +92,15 @@ def test_log_per_agent_writes_one_scalar_per_agent_and_value(make_run, tmp_path)
         "dpo/beta1/agent_0": [(7, 1.0)],
         "dpo/beta1/agent_1": [(7, 2.0)],
     }
+
+
+def test_an_option_a_checkpoint_predates_takes_its_default_only_if_it_changes_no_result():
+    """`--compile` arrived after the first MPE checkpoints: they still resume and evaluate (compiling changes no
+    result); an option that shapes the run (here --hidden-size) must still be typed."""
+    module = load_script("dpo_mpe")
+    saved = {key: value for key, value in vars(module.Args(hidden_size=64)).items() if key != "compile"}
+    args = saved_args({"args": saved, "script": "dpo_mpe.py"}, module.Args)
+    assert args.compile is True and args.hidden_size == 64
+    del saved["hidden_size"]
+    with pytest.raises(ValueError, match="without --hidden-size; give each on the command line"):
+        saved_args({"args": saved, "script": "dpo_mpe.py"}, module.Args)

@@ -202,15 +202,21 @@ def test_unreadable_and_diverged_checkpoints_are_refused_and_resume_keeps_the_ru
         resume_args(checkpoint, module.Args, {"eval_episodes": 3}, path, may_change)  # the eval env's own state
 
 
-def test_a_checkpoint_of_the_scripts_before_cleandpo_run_resumes(sc2_run, fake_sc2, tmp_path):
-    """Format 0 (no `format` key, the two env states as `envs` and `eval_envs`): what the scripts wrote before."""
+def test_a_checkpoint_of_an_older_format_is_refused_in_one_line_and_still_evaluates(sc2_run, fake_sc2, tmp_path):
+    """Formats 0 (before cleandpo.run) and 1 (before the scripts' one Adam optimizer) cannot be resumed: one line,
+    exit status 2, nothing written; `python -m cleandpo.evaluate` still plays the agents they hold."""
     checkpoint = torch.load(sc2_run["kept"], weights_only=False)
-    old = {key: value for key, value in checkpoint.items() if key not in ("format", "file_sha256")}
-    old |= {"envs": None, "eval_envs": None, "script_path": "/elsewhere/algos/dpo_smac.py"}
-    path = tmp_path / "old.cleandpo_model"
-    torch.save(old, path)
-    result = run_script("dpo_smac", ["--resume", str(path), "--total-timesteps", "30"], tmp_path, env=fake_sc2)
+    for version in (0, 1):
+        old = {key: value for key, value in checkpoint.items() if key != "format"} | ({"format": 1} if version else {})
+        path = tmp_path / f"format_{version}.cleandpo_model"
+        torch.save(old, path)
+        result = run_script("dpo_smac", ["--resume", str(path), "--total-timesteps", "30"], tmp_path, env=fake_sc2)
+        assert result.returncode == 2, result.stderr[-3000:]
+        (line,) = result.stderr.strip().splitlines()
+        assert f"has checkpoint format {version}, from before the scripts kept one Adam optimizer" in line
+        assert not (tmp_path / "runs").exists()
+    environment = {**os.environ, **fake_sc2}
+    command = [sys.executable, "-m", "cleandpo.evaluate", str(path), "--episodes", "2"]
+    result = subprocess.run(command, cwd=tmp_path, env=environment, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "at iteration 2, global_step 20" in result.stdout and "starts new episodes" in result.stdout
-    (saved,) = tmp_path.glob("runs/sc2_2s3z__*/*.cleandpo_model")  # the run's own folder, here under tmp_path
-    assert torch.load(saved, weights_only=False)["format"] == 1  # saved again, in today's layout
+    assert re.search(r"^win_rate: \d\.\d{3}$", result.stdout, re.M), result.stdout
