@@ -180,12 +180,15 @@ def make_update(
     return update
 
 
-def _update(script: str, seed: int = 0, compiled: bool = False, bfloat16: bool = False) -> Callable[[], None]:
-    """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch."""
+def _update(
+    script: str, seed: int = 0, compiled: bool = False, bfloat16: bool = False, learners: int | None = None
+) -> Callable[[], None]:
+    """A closure running one iteration's update of `script` (default Args) on a fixed synthetic batch; `learners`
+    (default: the script's 5 agents) sets how many independent learners the agent axis batches."""
     module = _load(script)
     args = module.Args()
     torch.manual_seed(seed)
-    num_agents, obs_size, num_actions = args.num_agents, 22, 5  # simple spread at N = 5
+    num_agents, obs_size, num_actions = learners or args.num_agents, 22, 5  # simple spread's observation at N = 5
     batch_size = args.num_envs * args.num_steps
     agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
     params = [*agents.actor.parameters(), *agents.critic.parameters()]
