@@ -359,7 +359,7 @@ def saved_args(checkpoint: dict, args_class: type[A], given: dict[str, Any] | No
     saved = dict(checkpoint["args"])
     fields = {field.name for field in dataclasses.fields(args_class)}
     defaults = {f.name: f.default for f in dataclasses.fields(args_class) if f.default is not dataclasses.MISSING}
-    given = {**{n: defaults[n] for n in RESUME_MAY_CHANGE if n in fields - set(saved) and n in defaults}, **given}
+    given = {**{n: defaults[n] for n in RESUME_MAY_CHANGE if n in defaults and n not in saved}, **given}
     unknown = sorted(set(saved) - fields)
     if unknown:
         listed = ", ".join(f"{option(n)}={saved[n]!r}" for n in unknown)
