@@ -1,14 +1,10 @@
 """Learning curves and aggregate scores from benchmark folders or the committed results/ CSVs, with rliable.
 
-Reads either layout of `cleandpo.benchmark`: run folders ``ROOT/<task>/<algo>/seed_<n>/scalars.csv`` or the compact
-``ROOT/<task>/<algo>/seed_<n>.csv.gz`` of `cleandpo.results` (e.g. ``results/mpe``). The figure follows the paper's
-layout: one panel per task, algorithms as colours, the mean over seeds with a 95% stratified-bootstrap confidence
-band. The table gives, per task and algorithm, the final score (mean of each run's last `--final-fraction` of logged
-points) as mean and IQM (interquartile mean) with 95% stratified-bootstrap intervals, computed by `rliable`
-(Agarwal et al., 2021: the field's standard), normalised per task when reference scores are given. ``--aggregate``
-adds each algorithm's IQM over every task and seed (normalise first, with ``--reference``); ``--compare X Y`` adds
-the probability that X's final score beats Y's, per task and overall, with its interval. The table is printed and
-written to ``<out>_table.md``; ``--marl-eval`` also writes the runs in marl-eval's JSON layout.
+Reads ``ROOT/<task>/<algo>/seed_<n>/scalars.csv`` (`cleandpo.benchmark`) or ``ROOT/<task>/<algo>/seed_<n>.csv.gz``
+(`cleandpo.results`). The figure: one panel per task, the mean over seeds per algorithm with a 95% stratified-bootstrap
+band. The table (printed and written to ``<out>_table.md``): each run's final score (its last `--final-fraction` of
+points) as mean and IQM with 95% stratified-bootstrap intervals from `rliable`, normalised with ``--reference``;
+``--aggregate`` adds the IQM over all tasks, ``--compare X Y`` the probability that X beats Y.
 
 Example::
 
@@ -79,11 +75,8 @@ def load_curves(
 
 
 def interval_estimates(scores: dict, statistic, reps: int, seed: int = 0) -> tuple[dict, dict]:
-    """rliable's stratified-bootstrap point estimates and 95% percentile intervals, reproducible for a given seed.
-
-    `scores` maps a name to a (runs, tasks, ...) array, or to a pair of them for a statistic of two algorithms.
-    rliable draws its resamples from numpy's global generator; it is seeded here and restored afterwards.
-    """
+    """rliable's stratified-bootstrap estimates and 95% intervals of `scores` (name -> (runs, tasks, ...) array, or a
+    pair of them), reproducible: numpy's global generator, which rliable draws from, is seeded and restored."""
     try:
         from rliable import library
     except ImportError:
@@ -101,21 +94,6 @@ def iqm_statistic(scores: np.ndarray) -> np.ndarray:
     from rliable import metrics
 
     return np.array([metrics.aggregate_iqm(scores)])
-
-
-def mean_statistic(scores: np.ndarray) -> np.ndarray:
-    return np.array([np.mean(scores)])
-
-
-def improvement_statistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    from rliable import metrics
-
-    return np.array([metrics.probability_of_improvement(x, y)])
-
-
-def curve_statistic(scores: np.ndarray) -> np.ndarray:
-    """The mean over seeds at each point of a (seeds, 1, points) array of curves."""
-    return scores.mean(axis=(0, 1))
 
 
 def on_grid(runs: dict[int, tuple[np.ndarray, np.ndarray]], points: int = 100) -> tuple[np.ndarray, np.ndarray]:
@@ -154,12 +132,8 @@ def aggregate_table(
     reps: int = 10_000,
     overall: bool = False,
 ) -> list[dict]:
-    """Rows of task, algo, seeds, mean and IQM with 95% stratified-bootstrap intervals (rliable).
-
-    Normalised where a reference is given. With `overall`, one more row per algorithm: IQM and mean over every task
-    and seed together, resampling seeds within each task (needs the same number of seeds on every task); skipped
-    when there is one task.
-    """
+    """Rows of task, algo, seeds, mean and IQM with 95% stratified-bootstrap intervals (rliable), normalised where a
+    reference is given; `overall` adds a row per algorithm over every task (the same seed count on each) and seed."""
     scores = normalised(scores, references)
     rows = []
     for task in sorted(scores):
@@ -182,7 +156,7 @@ def aggregate_table(
 def table_row(task: str, algo: str, matrix: np.ndarray, reps: int) -> dict:
     """One table row from a (seeds, tasks) matrix of final scores."""
     points, intervals = {}, {}
-    for name, statistic in (("mean", mean_statistic), ("iqm", iqm_statistic)):
+    for name, statistic in (("mean", lambda scores: np.array([np.mean(scores)])), ("iqm", iqm_statistic)):
         point, interval = interval_estimates({algo: matrix}, statistic, reps)
         points[name], intervals[name] = float(point[algo][0]), tuple(float(x) for x in interval[algo][:, 0])
     return {
@@ -197,11 +171,14 @@ def table_row(task: str, algo: str, matrix: np.ndarray, reps: int) -> dict:
 
 
 def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, reps: int = 10_000) -> list[dict]:
-    """P(X's final score > Y's) per task where both ran, and over those tasks together, with 95% intervals (rliable).
+    """P(X's final score > Y's) per task where both ran, and over those tasks together, with 95% intervals: rliable's
+    probability of improvement (Mann-Whitney per task, averaged), resampling each algorithm's seeds per task."""
 
-    rliable's probability of improvement: the Mann-Whitney statistic per task (ties count half), averaged over
-    tasks; the interval resamples each algorithm's seeds within each task independently.
-    """
+    def improvement(x_scores: np.ndarray, y_scores: np.ndarray) -> np.ndarray:
+        from rliable import metrics
+
+        return np.array([metrics.probability_of_improvement(x_scores, y_scores)])
+
     tasks = sorted(task for task, algos in scores.items() if x in algos and y in algos)
     if not tasks:
         raise ValueError(f"--compare {x} {y}: no task has runs of both")
@@ -214,7 +191,7 @@ def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, r
             print(f"--compare: no '{label}' row, the seed counts differ between tasks")
             continue  # rliable needs a (seeds, tasks) matrix per algorithm; the per-task rows still cover it
         pair = {f"{x},{y}": [np.stack(xs, axis=1), np.stack(ys, axis=1)]}
-        point, interval = interval_estimates(pair, improvement_statistic, reps)
+        point, interval = interval_estimates(pair, improvement, reps)
         low, high = interval[f"{x},{y}"][:, 0]
         rows.append({"task": label, "x": x, "y": y, "p": float(point[f"{x},{y}"][0]), "ci": (float(low), float(high))})
     return rows
@@ -259,10 +236,8 @@ def plot(
     hline_label: str = "",
     title: str = "",
 ) -> list[Path]:
-    """One panel per task, mean and 95% stratified-bootstrap band per algorithm; writes ``out``.png and ``out``.pdf.
-
-    `hline` is one reference level for every panel or a level per task (e.g. each task's random-policy return).
-    """
+    """One panel per task, mean and 95% stratified-bootstrap band per algorithm, `hline` a level for every panel or
+    per task (e.g. the random-policy return); writes ``out``.png and ``out``.pdf."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -276,7 +251,7 @@ def plot(
     for ax, task in zip(axes[0], tasks, strict=True):
         for algo in sorted(curves[task]):
             grid, values = on_grid(curves[task][algo])
-            point, interval = interval_estimates({algo: values[:, None, :]}, curve_statistic, reps=2000)
+            point, interval = interval_estimates({algo: values[:, None, :]}, lambda c: c.mean(axis=(0, 1)), reps=2000)
             low, high = interval[algo]
             ax.plot(grid, point[algo], color=colours[algo], label=f"{algo} ({len(values)} seeds)")
             ax.fill_between(grid, low, high, color=colours[algo], alpha=0.2, linewidth=0)

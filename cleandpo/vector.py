@@ -1,15 +1,9 @@
 """The vector runner: many copies of a PettingZoo task stepped as one batch of per-agent arrays.
 
-Two kinds of environment feed it through one interface, `BatchedEnv`:
-- native batched ports (the stochastic game, MPE), whose state carries a leading env axis so that stepping every copy
-  is one array operation; their single-copy PettingZoo view is `ParallelView` over the same code;
-- any PettingZoo `ParallelEnv`, wrapped copy by copy in `LoopedParallelEnv` (MuJoCo, third-party envs).
-
-`VectorEnv` adds what every training loop needs on top: automatic reset, the final observation of a finished episode
-(for bootstrapping at truncation), and team episode statistics.
-
-Array conventions: every per-agent quantity is a dict keyed by agent name holding an array whose first axis is the
-env copy, e.g. ``obs["agent_0"].shape == (num_envs, *obs_shape)``. Agents may differ in observation and action spaces.
+`BatchedEnv` is the interface: natively batched ports (stochastic game, MPE, SMAX; single-copy view `ParallelView`)
+or any PettingZoo `ParallelEnv` copied in `LoopedParallelEnv`. `VectorEnv` adds automatic reset, final observations
+and team episode statistics. Every per-agent quantity is a dict keyed by agent of arrays whose first axis is the copy,
+e.g. ``obs["agent_0"].shape == (num_envs, *obs_shape)``; agents may differ in spaces.
 """
 
 from __future__ import annotations
@@ -17,6 +11,7 @@ from __future__ import annotations
 import abc
 import functools
 import math
+import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,11 +23,23 @@ AgentArrays = dict[str, np.ndarray]
 StepResult = tuple[AgentArrays, AgentArrays, AgentArrays, AgentArrays, dict[str, Any]]
 
 
+def check_int(name: str, value: Any, minimum: int, why: str = "") -> int:
+    """`value` as an int if it is an integer (not a bool or float) >= `minimum`, else a ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}{why}, got {value!r}")
+    return int(value)
+
+
 def check_seed(seed: Any) -> int | None:
     """`seed` if it is None or an integer >= 0 (what numpy's generators accept), else a ValueError naming it."""
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
         raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
     return None if seed is None else int(seed)
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory (what a table must fit in)."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
@@ -51,11 +58,8 @@ def restore_rng(state: Any, what: str) -> np.random.Generator:
 
 
 def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], num_envs: int) -> AgentArrays:
-    """Validate a batch of actions against each agent's single-copy action space and return them as arrays.
-
-    Nothing is coerced: a float action for a discrete space, a wrong shape, a value outside a discrete range or a
-    non-finite continuous action raises a ValueError naming the agent, the value and what was expected.
-    """
+    """The actions as arrays, checked (never coerced) against each agent's single-copy space: a ValueError names
+    the agent and what was expected for a wrong shape or dtype, an out-of-range discrete or non-finite action."""
     missing = sorted(set(spaces) - set(actions))
     extra = sorted(set(actions) - set(spaces))
     if missing or extra:
@@ -93,13 +97,11 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
 class BatchedEnv(abc.ABC):
     """`num_envs` copies of one task, stepped together; what `VectorEnv` drives.
 
-    Implementations set `possible_agents`, `num_envs` and `metadata`, and implement `observation_space`,
-    `action_space`, `_reset` and `_step`. Observations are float32. `step` does not reset finished copies:
-    `VectorEnv` does that, so a natively batched env only needs to reset a subset of its copies.
-
-    Infos returned by `_reset` and `_step` are a dict whose values are either a per-env array (a fact about the step,
-    e.g. ``success``) or a dict keyed by agent of per-env arrays (a fact about the current observation, e.g.
-    ``action_mask``).
+    Implementations set `possible_agents`, `num_envs`, `metadata` and either the spaces every agent shares
+    (`_observation_space`, `_action_space`) or the space methods, and implement `_reset` (of the copies in a mask)
+    and `_step` (of every copy, with checked actions; finished copies are reset by `VectorEnv`). Observations are
+    float32. Infos are per-env arrays (a fact about the step, e.g. ``success``) or dicts keyed by agent of them (a
+    fact about the returned observation, e.g. ``action_mask``).
     """
 
     possible_agents: list[str]
@@ -108,13 +110,11 @@ class BatchedEnv(abc.ABC):
     render_mode: str | None = None
     _ever_reset: np.ndarray | None = None  # per copy; `reset` sets it, and `set_state` implementations set it all
 
-    @abc.abstractmethod
     def observation_space(self, agent: str) -> gymnasium.Space:
-        """Observation space of one copy for `agent`."""
+        return self._observation_space
 
-    @abc.abstractmethod
     def action_space(self, agent: str) -> gymnasium.Space:
-        """Action space of one copy for `agent`."""
+        return self._action_space
 
     @abc.abstractmethod
     def _reset(self, env_mask: np.ndarray, seed: int | None) -> tuple[AgentArrays, dict[str, Any]]:
@@ -126,9 +126,7 @@ class BatchedEnv(abc.ABC):
 
     def reset(self, seed: int | None = None, env_mask: np.ndarray | None = None) -> tuple[AgentArrays, dict[str, Any]]:
         """Reset the copies in `env_mask` (all when None; a bool array of shape (num_envs,)); `seed` reseeds the batch.
-
-        Stepping raises until every copy has been reset once (or restored by `set_state`).
-        """
+        Stepping raises until every copy has been reset once (or restored by `set_state`)."""
         seed = check_seed(seed)
         if env_mask is None:
             env_mask = np.ones(self.num_envs, dtype=bool)
@@ -157,10 +155,7 @@ class BatchedEnv(abc.ABC):
         return None
 
     def get_state(self) -> dict[str, Any]:
-        """Everything needed to continue every copy exactly where it is (for checkpoints that resume bit for bit).
-
-        Natively batched ports implement it; others raise, and a resumed run starts their episodes afresh.
-        """
+        """Everything needed to continue every copy bit for bit (checkpoints); raises where the env cannot."""
         raise NotImplementedError(f"{type(self).__name__} cannot save its simulation state")
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -168,14 +163,11 @@ class BatchedEnv(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} cannot restore a simulation state")
 
     def close(self) -> None:  # noqa: B027 - most envs hold nothing to release
-        """Release resources."""
+        pass
 
 
 class ParallelView(ParallelEnv):
-    """The PettingZoo ParallelEnv of one copy of a `BatchedEnv`: the same code path as the batched runner.
-
-    After an episode ends `agents` is empty, and stepping again raises until `reset` is called.
-    """
+    """The PettingZoo ParallelEnv of one copy of a `BatchedEnv` (the same code); `agents` empties when it ends."""
 
     def __init__(self, batched: BatchedEnv):
         if batched.num_envs != 1:
@@ -218,11 +210,7 @@ class ParallelView(ParallelEnv):
         return out
 
     def _agent_infos(self, infos: dict[str, Any]) -> dict[str, dict[str, Any]]:
-        per_agent: dict[str, dict[str, Any]] = {a: {} for a in self.possible_agents}
-        for key, value in infos.items():
-            for agent in self.possible_agents:
-                per_agent[agent][key] = value[agent][0] if isinstance(value, dict) else value[0]
-        return {a: per_agent[a] for a in self.agents}
+        return {a: {key: (v[a] if isinstance(v, dict) else v)[0] for key, v in infos.items()} for a in self.agents}
 
     def state(self) -> np.ndarray:
         if not hasattr(self.batched, "state"):
@@ -242,11 +230,8 @@ def stack_agent_infos(
     agents: Sequence[str],
     action_space: Callable[[str], gymnasium.Space],
 ) -> dict[str, Any]:
-    """Stack the copies' PettingZoo per-agent infos into the runner's layout (see `BatchedEnv`).
-
-    `action_mask` stays per agent (an agent without one gets an all-legal mask); any other numeric info becomes a
-    per-env array taken from the first agent that reports it. Copies outside `valid` (not reset) get zeros.
-    """
+    """The copies' PettingZoo per-agent infos in the runner's layout (see `BatchedEnv`): `action_mask` per agent
+    (all legal where missing), any other numeric info per env from the first agent reporting it (0 outside `valid`)."""
     stacked: dict[str, Any] = {}
     samples: dict[str, Any] = {}
     for i in np.flatnonzero(valid):
@@ -276,11 +261,7 @@ def stack_agent_infos(
 
 
 class LoopedParallelEnv(BatchedEnv):
-    """`num_envs` independent PettingZoo ParallelEnvs stepped one after another in this process.
-
-    For environments that are not natively batched (e.g. MuJoCo). Every agent must stay in the episode until it ends
-    together (terminated or truncated at the same step), which holds for the cooperative tasks here.
-    """
+    """`num_envs` PettingZoo ParallelEnvs stepped one after another; every agent stays until the episode ends."""
 
     def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]]):
         if len(env_fns) < 1:
@@ -371,23 +352,11 @@ class LoopedParallelEnv(BatchedEnv):
 class VectorEnv:
     """Automatic reset, final observations and team episode statistics over a `BatchedEnv`.
 
-    `step` returns ``(obs, rewards, terminations, truncations, infos)``: per-agent dicts of ``(num_envs, ...)`` arrays.
-    A copy whose episode ended this step (every agent terminated or truncated) is reset at once, so `obs` holds its
-    first observation of the next episode; ``infos`` then carries
-
-    - ``"final_obs"``: per agent, the last observation of each copy (bootstrap from it at truncation; equal to `obs`
-      for copies that did not finish),
-    - ``"done"``: (num_envs,) bool, which copies finished,
-    - ``"episode_return"`` / ``"episode_length"``: (num_envs,) team return (the shared reward summed over time; with
-      per-agent rewards, their mean over agents) and length, valid where ``done``,
-    - the env's own per-env infos of the step (e.g. ``"success"``), describing the final step where ``done``,
-    - per-agent infos (e.g. ``"action_mask"``) describing the returned `obs`.
-
-    These are the semantics of Gymnasium's ``AutoresetMode.SAME_STEP``, but not its code: that autoreset lives inside
-    ``SyncVectorEnv``/``AsyncVectorEnv``, which step a list of single-agent ``gymnasium.Env``s one by one, while the
-    natively batched ports here reset a subset of their copies in one array operation and key everything by agent.
-    ``final_obs`` is also dense (every copy; `obs` where not done) rather than Gymnasium's object array with None,
-    so that bootstrapping at truncation is one ``np.where``.
+    `step` returns ``(obs, rewards, terminations, truncations, infos)`` of per-agent ``(num_envs, ...)`` arrays; a
+    copy whose every agent is done is reset at once (Gymnasium's ``AutoresetMode.SAME_STEP``, per agent and for a
+    subset of copies). ``infos`` holds ``"final_obs"`` (per agent, dense: `obs` where not done), ``"done"``,
+    ``"episode_return"`` (the team reward, the mean over agents, summed) and ``"episode_length"`` (valid where
+    ``done``), the env's per-env infos of the step and its per-agent infos describing the returned `obs`.
     """
 
     def __init__(self, batched: BatchedEnv):

@@ -16,24 +16,16 @@ from dataclasses import dataclass
 class Scenario:
     """One MuJoCo task's joint graph, the agents' joints per partition and what an agent observes by default."""
 
-    edges: tuple[tuple[str, ...], ...]
-    """Hyperedges: every joint in a tuple is one hop from every other joint in it."""
-    partitions: dict[str, tuple[tuple[str, ...], ...]]
-    """agent_conf -> per agent the joints it drives, in the order of its local action vector."""
-    depth0_categories: tuple[str, ...]
-    """Categories observed for the agent's own joints; deeper joints show their qpos only."""
-    global_qpos: tuple[int, ...]
-    """qpos addresses of the root joint(s) every agent observes (the x position, and y for a free root, excluded)."""
-    global_qvel: tuple[int, ...]
-    """qvel addresses of the root joint(s) every agent observes."""
-    bodies: dict[str, tuple[int, ...]] | None = None
-    """Body ids a joint reports for the body categories (cinert, cvel, cfrc_ext); None: the task has none."""
-    clip: tuple[tuple[str, float], ...] = ()
-    """Categories the v5 observation clips to [-bound, bound]; applied where agents read MuJoCo data directly."""
+    edges: tuple[tuple[str, ...], ...]  # hyperedges: every joint in a tuple is one hop from the others in it
+    partitions: dict[str, tuple[tuple[str, ...], ...]]  # agent_conf -> per agent its joints, in local action order
+    depth0_categories: tuple[str, ...]  # observed for the agent's own joints; deeper joints show their qpos only
+    global_qpos: tuple[int, ...]  # root qpos addresses every agent observes (not x, nor y for a free root)
+    global_qvel: tuple[int, ...]  # root qvel addresses every agent observes
+    bodies: dict[str, tuple[int, ...]] | None = None  # a joint's body ids for cinert, cvel, cfrc_ext (None: none)
+    clip: tuple[tuple[str, float], ...] = ()  # categories v5 clips to [-bound, bound] (applied to data reads)
 
     @property
-    def joints(self) -> tuple[str, ...]:
-        """All graph nodes (the actuated joints)."""
+    def joints(self) -> tuple[str, ...]:  # all graph nodes (the actuated joints)
         return tuple(sorted({joint for edge in self.edges for joint in edge}))
 
 
@@ -95,16 +87,7 @@ ANT = Scenario(
         "2x4": (("hip_1", "ankle_1", "hip_2", "ankle_2"), ("hip_3", "ankle_3", "hip_4", "ankle_4")),
         "2x4d": (("hip_1", "ankle_1", "hip_4", "ankle_4"), ("hip_2", "ankle_2", "hip_3", "ankle_3")),
         "4x2": (("hip_1", "ankle_1"), ("hip_2", "ankle_2"), ("hip_3", "ankle_3"), ("hip_4", "ankle_4")),
-        "8x1": (
-            ("hip_4",),
-            ("ankle_4",),
-            ("hip_1",),
-            ("ankle_1",),
-            ("hip_2",),
-            ("ankle_2",),
-            ("hip_3",),
-            ("ankle_3",),
-        ),
+        "8x1": tuple((joint,) for joint in "hip_4 ankle_4 hip_1 ankle_1 hip_2 ankle_2 hip_3 ankle_3".split()),
     },
     depth0_categories=("qpos", "qvel", "cfrc_ext"),
     bodies={
@@ -149,25 +132,9 @@ HUMANOID = Scenario(
         ),
         "17x1": tuple(
             (joint,)
-            for joint in (
-                "abdomen_y",
-                "abdomen_z",
-                "abdomen_x",
-                "right_hip_x",
-                "right_hip_z",
-                "right_hip_y",
-                "right_knee",
-                "left_hip_x",
-                "left_hip_z",
-                "left_hip_y",
-                "left_knee",
-                "right_shoulder1",
-                "right_shoulder2",
-                "right_elbow",
-                "left_shoulder1",
-                "left_shoulder2",
-                "left_elbow",
-            )
+            for joint in "abdomen_y abdomen_z abdomen_x right_hip_x right_hip_z right_hip_y right_knee left_hip_x "
+            "left_hip_z left_hip_y left_knee right_shoulder1 right_shoulder2 right_elbow left_shoulder1 left_shoulder2 "
+            "left_elbow".split()
         ),
     },
     depth0_categories=("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"),

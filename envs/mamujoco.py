@@ -1,12 +1,8 @@
 """Multi-agent MuJoCo: a Gymnasium MuJoCo v5 robot split into agents that each drive some of its joints.
 
-The paper's tasks (HalfCheetah 3x2, Hopper 3x1, Walker2d 3x2, Ant 4x2 at obsk 2; Humanoid 17x1) and every built-in
-partition of Gymnasium-Robotics' ``mamujoco_v1``. Each agent observes its own joints and the joints up to
-`agent_obsk` hops away in the joint graph (the obsk observation), or, with ``observation_mode="full_state"``, the
-whole v5 observation. Reward, termination and truncation are the single-agent ones, shared by every agent.
-
-Observations are gathered from MuJoCo's data arrays with index arrays computed once at construction, so a step costs
-little more than a step of the underlying Gymnasium environment. Docs: docs/envs/mamujoco.md.
+The paper's tasks and every partition of Gymnasium-Robotics' ``mamujoco_v1``. Each agent observes the joints up to
+`agent_obsk` hops from its own (obsk), gathered with index arrays built once, or the whole v5 observation
+(``observation_mode="full_state"``); reward and done are the single-agent ones, shared. Docs: docs/envs/mamujoco.md.
 """
 
 from __future__ import annotations
@@ -29,7 +25,7 @@ from cleandpo.envs._mamujoco_partitions import (
     SCENARIOS,
     Scenario,
 )
-from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, restore_rng, stack_agent_infos
+from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, check_int, restore_rng, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -56,40 +52,12 @@ def joints_by_depth(own: Sequence[str], edges: Sequence[Sequence[str]], k: int) 
     return levels
 
 
-def default_local_categories(scenario: str, agent_obsk: int) -> list[list[str]]:
-    """Per depth 0..k: the own joints' categories at depth 0, then qpos only (mamujoco_v1's defaults)."""
-    depth0 = list(SCENARIOS[scenario].depth0_categories)
-    return [depth0] + [["qpos"] for _ in range(agent_obsk)]
-
-
-def default_global_categories() -> list[str]:
-    """Root-joint categories every agent observes."""
-    return list(GLOBAL_CATEGORIES)
-
-
 class MaMuJoCoEnv(ParallelEnv):
     """PettingZoo ParallelEnv over ``gymnasium.make(f"{scenario}-v5", **gym_kwargs)`` with one agent per joint group.
 
-    Args:
-        scenario: "HalfCheetah", "Hopper", "Walker2d", "Ant" or "Humanoid".
-        agent_conf: the partition, e.g. "3x2" (see `partitions`).
-        agent_obsk: how many joint hops an agent sees beyond its own joints (0: only its own).
-        local_categories: per depth 0..agent_obsk, the data categories read per joint ("qpos", "qvel",
-            "qfrc_actuator") or per body ("cinert", "cvel", "cfrc_ext"; Ant and Humanoid only).
-        global_categories: root-joint categories every agent sees ("qpos", "qvel").
-        observation_mode: "obsk" (default, the paper's decentralised view) or "full_state" (every agent sees the
-            v5 observation, as in the DPO authors' code and the published MaMuJoCo baselines).
-        render_mode: None, "human", "rgb_array" or "depth_array"; on headless Linux with MUJOCO_GL unset, the
-            offscreen modes select MUJOCO_GL=egl, and "human" (a window) raises a RuntimeError.
-        gym_kwargs: passed to `gymnasium.make` (e.g. ``max_episode_steps``, ``ctrl_cost_weight``).
-
-    `gym_env` is the bare v5 env (``gymnasium.make(...).unwrapped``): the time limit is kept here, in the public
-    `elapsed_steps` and `max_episode_steps` (the registered 1000 unless ``max_episode_steps`` is given), with
-    TimeLimit's rule (truncated once elapsed_steps >= max_episode_steps), so a step makes no wrapper calls and a
-    checkpoint restores the count without touching a wrapper's private field.
-
-    Local actions are clipped to the action bounds before the v5 step, so the v5 control cost is that of the
-    clipped action (MuJoCo clamps the controls to the same bounds, so the physics does not change).
+    The arguments are tabled in docs/envs/mamujoco.md. `gym_env` is the bare v5 env; the time limit is kept here in
+    `elapsed_steps` and `max_episode_steps` with TimeLimit's rule. Local actions are clipped to the bounds before the
+    v5 step (so its control cost is the clipped action's; MuJoCo clamps the controls the same way).
     """
 
     metadata = {"name": "mamujoco_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
@@ -112,8 +80,7 @@ class MaMuJoCoEnv(ParallelEnv):
             raise ValueError(
                 f"unknown agent_conf {agent_conf!r} for {scenario}; valid choices: {sorted(spec.partitions)}"
             )
-        if isinstance(agent_obsk, bool) or not isinstance(agent_obsk, int | np.integer) or agent_obsk < 0:
-            raise ValueError(f"agent_obsk must be an integer >= 0, got {agent_obsk!r}")
+        check_int("agent_obsk", agent_obsk, 0)
         # every depth up to agent_obsk is a list built here (a huge value ran out of memory, issue 16); a path between
         # two of the model's joints has at most len(joints) - 1 hops, so a larger depth would see nothing more
         if agent_obsk > len(spec.joints) - 1:
@@ -130,15 +97,15 @@ class MaMuJoCoEnv(ParallelEnv):
         self.agent_obsk = int(agent_obsk)
         self.observation_mode = observation_mode
         self.local_categories = _check_local_categories(local_categories, scenario, spec, self.agent_obsk)
-        self.global_categories = _check_global_categories(global_categories)
+        self.global_categories = (
+            list(GLOBAL_CATEGORIES)
+            if global_categories is None
+            else _check_categories("global_categories", global_categories, GLOBAL_CATEGORIES)
+        )
 
-        max_episode_steps = gym_kwargs.get("max_episode_steps")
-        if max_episode_steps is not None and (
-            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer)
-        ):
-            raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {max_episode_steps!r}")
-        if max_episode_steps is not None and max_episode_steps < 1 and max_episode_steps != -1:
-            raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {max_episode_steps!r}")
+        limit = gym_kwargs.get("max_episode_steps")
+        if limit is not None and (type(limit) is bool or not isinstance(limit, int | np.integer) or -1 != limit < 1):
+            raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {limit!r}")
         if render_mode == "human":
             _check_display()
         if render_mode in ("rgb_array", "depth_array"):
@@ -146,7 +113,7 @@ class MaMuJoCoEnv(ParallelEnv):
         self.render_mode = render_mode
         self._gym_kwargs = dict(gym_kwargs)
         wrapped = gymnasium.make(f"{scenario}-v5", render_mode=render_mode, **gym_kwargs)
-        self.max_episode_steps: int | None = wrapped.spec.max_episode_steps if max_episode_steps != -1 else None
+        self.max_episode_steps: int | None = wrapped.spec.max_episode_steps if limit != -1 else None
         self.elapsed_steps = 0
         self.gym_env = wrapped.unwrapped
         model = self.gym_env.model
@@ -167,29 +134,25 @@ class MaMuJoCoEnv(ParallelEnv):
         low, high = self.gym_env.action_space.low, self.gym_env.action_space.high
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
         self._action_spaces: dict[str, gymnasium.spaces.Box] = {}
-        self._action_shapes: list[tuple[int]] = []
         for agent, joints in self.agent_joints.items():
             ids = [joint_info[joint][0] for joint in joints]
             self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
-            self._action_shapes.append((len(ids),))
         self._all_false = dict.fromkeys(self.possible_agents, False)
         self._agent_set = set(self.possible_agents)
-        self._action_checks = list(zip(self.possible_agents, self._action_shapes, strict=True))
+        self._action_checks = [(agent, space.shape) for agent, space in self._action_spaces.items()]
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
-        self._observation_spaces: dict[str, gymnasium.spaces.Box] = {}
         if observation_mode == "full_state":
             dim = self.state_space.shape[0]
             self._labels = {agent: [f"state[{i}]" for i in range(dim)] for agent in self.possible_agents}
         else:
             self._build_gather(spec, joint_info)
-        for agent in self.possible_agents:
-            shape = (len(self._labels[agent]),)
-            self._observation_spaces[agent] = gymnasium.spaces.Box(-np.inf, np.inf, shape, dtype=np.float64)
+        self._observation_spaces = {
+            agent: gymnasium.spaces.Box(-np.inf, np.inf, (len(labels),), dtype=np.float64)
+            for agent, labels in self._labels.items()
+        }
         self._state: np.ndarray | None = None
-
-    # --- construction of the observation gather -------------------------------------------------------------------
 
     def _build_gather(self, spec: Scenario, joint_info: dict[str, tuple[int, int, int]]) -> None:
         """List what every agent observes, in mamujoco_v1's order, and index it into one source vector."""
@@ -226,12 +189,8 @@ class MaMuJoCoEnv(ParallelEnv):
         self._gather = self._locate(elements, spec)
 
     def _locate(self, elements: list[tuple[str, int]], spec: Scenario) -> np.ndarray:
-        """Positions of `elements` in the source vector that `_observe` gathers from.
-
-        The source is the v5 observation itself where it holds every element (the default for every task: no copy,
-        and its clipping of velocities and contact forces is the one we want); otherwise it is a concatenation of the
-        MuJoCo data arrays the agents read, clipped as the v5 observation would clip them.
-        """
+        """Positions of `elements` in the source `_observe` gathers from: the v5 observation where it holds them all
+        (the default: no copy, its own clipping), else the MuJoCo data arrays read, clipped as v5 would clip them."""
         blocks = _state_blocks(self.gym_env, self.state_space.shape[0])
         if all(name in blocks and element >= blocks[name][1] for name, element in elements):
             self._source_names: list[str] = []
@@ -265,8 +224,6 @@ class MaMuJoCoEnv(ParallelEnv):
             if not np.shares_memory(flat, array):
                 raise RuntimeError(f"MuJoCo data.{name} is not contiguous; cannot gather from it without copying")
             self._sources.append(flat)
-
-    # --- PettingZoo API ---------------------------------------------------------------------------------------------
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._observation_spaces[agent]
@@ -309,11 +266,8 @@ class MaMuJoCoEnv(ParallelEnv):
         )
 
     def step_global(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
-        """One step with the whole robot's v5 action as `global_action` makes it (float64, actuator order, within
-        the bounds; not checked again): the v5 observation, reward, termination, truncation and info.
-
-        `step` is this plus the per-agent dicts; `BatchedMaMuJoCo` calls it directly to skip them.
-        """
+        """One v5 step with the whole robot's action as `global_action` makes it (not checked again): the v5
+        observation, reward, termination, truncation and info (`step` adds the per-agent dicts)."""
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
         state, reward, terminated, _, info = self.gym_env.step(action)  # the bare v5 env never truncates
@@ -326,10 +280,8 @@ class MaMuJoCoEnv(ParallelEnv):
         return state, float(reward), terminated, truncated, info
 
     def global_action(self, actions: dict[str, Any]) -> np.ndarray:
-        """The v5 action (float64, actuator order, clipped to the bounds) that the agents' local actions make up.
-
-        Raises ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries.
-        """
+        """The v5 action (float64, actuator order, clipped) of the agents' local actions; a ValueError for missing
+        or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries."""
         if not isinstance(actions, dict) or actions.keys() != self._agent_set:
             given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
             raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
@@ -374,13 +326,8 @@ class MaMuJoCoEnv(ParallelEnv):
         return self._state.copy()
 
     def get_state(self) -> dict[str, Any]:
-        """Everything needed to continue this copy bit for bit (for checkpoints that resume exactly).
-
-        MuJoCo's integration state (time, qpos, qvel, act, the solver's warm start, ctrl, applied forces, ...), one
-        array per component so that a checkpoint names what it holds; the body poses the v5 step reads before it
-        simulates (see `_STEP_READS`); the time limit's step count; the v5 env's random generator (reset noise); the
-        live agents and the last global state.
-        """
+        """Everything needed to continue this copy bit for bit: MuJoCo's integration state (one array per component),
+        the body poses a v5 step reads (`_STEP_READS`), the step count, the v5 generator, the live agents, the state."""
         unwrapped = self.gym_env
         rng = unwrapped._np_random  # the private field: the public property would create a generator if none exists
         return {
@@ -398,10 +345,7 @@ class MaMuJoCoEnv(ParallelEnv):
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what `get_state` returned, from this task (scenario and agent_conf must match).
-
-        Everything is checked before anything is changed, so a state that does not fit leaves the env as it was.
-        """
+        """Restore what `get_state` returned for this task; checked whole before anything changes."""
         self._apply_state(self._check_state(state))
 
     def _check_state(self, state: Any) -> dict[str, Any]:
@@ -484,20 +428,14 @@ class MaMuJoCoEnv(ParallelEnv):
 
 
 class BatchedMaMuJoCo(BatchedEnv):
-    """`num_envs` copies of one task stepped in one loop, with the agents' actions and observations as arrays.
-
-    What `VectorEnv(LoopedParallelEnv([MaMuJoCoEnv...]))` gives, bit for bit and with the same reset seeds (tested),
-    without building per-copy, per-agent dicts on the way in and out: the actions of all copies are joined, ordered
-    and clipped in one array operation, each copy makes one v5 step (`MaMuJoCoEnv.step_global`), and the
-    observations of all copies are gathered into one array. A joint step then costs little more than the v5 step.
-    Actions arrive checked by `BatchedEnv.step` (shape, dtype, finite); out-of-bound values are clipped, as
-    `MaMuJoCoEnv.step` clips them. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode` (and the renderer's `width`
-    and `height`) apply to copy 0 only, the copy `render` shows, so the other copies pay for no renderer.
+    """`num_envs` copies stepped in one loop: what `VectorEnv(LoopedParallelEnv([MaMuJoCoEnv...]))` gives, bit for bit
+    (tested), without per-copy, per-agent dicts: actions of all copies joined, ordered and clipped as one array, one
+    `step_global` per copy, observations gathered as one array. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode`,
+    `width` and `height` go to copy 0 only (the copy `render` shows).
     """
 
     def __init__(self, num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        num_envs = check_int("num_envs", num_envs, 1)
         rendering = {key: kwargs.pop(key) for key in ("render_mode", "width", "height") if key in kwargs}
         self.copies = [
             MaMuJoCoEnv(scenario, agent_conf, agent_obsk, **kwargs, **(rendering if i == 0 else {}))
@@ -656,38 +594,27 @@ def _joint_addresses(model: mujoco.MjModel, joint: str, scenario: str) -> tuple[
 def _check_local_categories(
     categories: Sequence[Sequence[str]] | None, scenario: str, spec: Scenario, agent_obsk: int
 ) -> list[list[str]]:
-    if categories is None:
-        return default_local_categories(scenario, agent_obsk)
+    if categories is None:  # mamujoco_v1's defaults: the own joints' categories, then qpos only
+        return [list(spec.depth0_categories)] + [["qpos"] for _ in range(agent_obsk)]
     valid = list(JOINT_CATEGORIES) + (list(BODY_CATEGORIES) if spec.bodies is not None else [])
     if isinstance(categories, str) or len(categories) != agent_obsk + 1:
         raise ValueError(
             f"local_categories must be a list of agent_obsk + 1 = {agent_obsk + 1} lists (one per depth), "
             f"got {categories!r}"
         )
-    checked = []
-    for depth, level in enumerate(categories):
-        if isinstance(level, str):
-            raise ValueError(f"local_categories[{depth}] must be a list of categories, got the string {level!r}")
-        for category in level:
-            if category not in valid:
-                raise ValueError(f"unknown local category {category!r} for {scenario}; valid choices: {valid}")
-        if len(set(level)) != len(level):
-            raise ValueError(f"local_categories[{depth}] repeats a category: {list(level)}")
-        checked.append(list(level))
-    return checked
+    return [_check_categories(f"local_categories[{d}]", level, valid, scenario) for d, level in enumerate(categories)]
 
 
-def _check_global_categories(categories: Sequence[str] | None) -> list[str]:
-    if categories is None:
-        return default_global_categories()
-    if isinstance(categories, str):
-        raise ValueError(f"global_categories must be a list of categories, got the string {categories!r}")
-    for category in categories:
-        if category not in GLOBAL_CATEGORIES:
-            raise ValueError(f"unknown global category {category!r}; valid choices: {list(GLOBAL_CATEGORIES)}")
-    if len(set(categories)) != len(categories):
-        raise ValueError(f"global_categories repeats a category: {list(categories)}")
-    return list(categories)
+def _check_categories(what: str, level: Any, valid: Sequence[str], scenario: str | None = None) -> list[str]:
+    if isinstance(level, str):
+        raise ValueError(f"{what} must be a list of categories, got the string {level!r}")
+    for category in level:
+        if category not in valid:
+            kind, where = ("local", f" for {scenario}") if scenario else ("global", "")
+            raise ValueError(f"unknown {kind} category {category!r}{where}; valid choices: {list(valid)}")
+    if len(set(level)) != len(level):
+        raise ValueError(f"{what} repeats a category: {list(level)}")
+    return list(level)
 
 
 def _state_blocks(unwrapped: Any, state_dim: int) -> dict[str, tuple[int, int]]:

@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import functools
 import itertools
-import os
 from typing import Any
 
 import gymnasium
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cleandpo.vector import BatchedEnv, ParallelView, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, memory_bytes, restore_rng
 
 TASKS = ("simple_spread", "line_control", "circle_control")
 
@@ -55,9 +54,6 @@ _DEFAULT_VISION = {"simple_spread": np.inf, "line_control": 1.0, "circle_control
 _RENDER_MODES = (None, "rgb_array", "human")
 
 
-# --- geometry shared by the env and its tests --------------------------------------------------------------------
-
-
 def line_far_landmark(landmark0: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """Landmark 1 of line control: LINE_LENGTH from `landmark0` (..., 2) at angle `theta` (...), turned in 5-degree
     steps until strictly inside the arena box. All 72 turns are tried at once and the first inside one is kept."""
@@ -85,9 +81,6 @@ def circle_targets(positions: np.ndarray, centre: np.ndarray) -> np.ndarray:
     num_agents = positions.shape[-2]
     target_angles = angles.min(axis=-1, keepdims=True) + (2 * np.pi / num_agents) * np.arange(num_agents)
     return centre[..., None, :] + CIRCLE_RADIUS * np.stack([np.cos(target_angles), np.sin(target_angles)], axis=-1)
-
-
-# --- optimal matching ----------------------------------------------------------------------------------------------
 
 
 @functools.cache
@@ -122,17 +115,6 @@ def optimal_matching(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return columns, np.take_along_axis(cost, columns[..., None], axis=2)[..., 0]
 
 
-# --- the environment -----------------------------------------------------------------------------------------------
-
-
-def _check_int(name: str, value: Any, minimum: int, why: str = "") -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= {minimum}{why}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}{why}, got {value}")
-    return int(value)
-
-
 def _check_float(name: str, value: Any, positive: bool, allow_inf: bool = False) -> float:
     bound = "> 0" if positive else ">= 0"
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -144,14 +126,11 @@ def _check_float(name: str, value: Any, positive: bool, allow_inf: bool = False)
 
 
 def _check_memory(num_envs: int, num_agents: int, obs_dim: int) -> None:
-    """Refuse, before allocating, a batch whose step would not fit in this machine's memory.
-
-    The contact forces use a (num_agents, pairs) incidence table and a (num_envs, num_agents, pairs) float64
-    temporary per step, pairs = num_agents * (num_agents - 1) / 2, so memory grows with the cube of the agent count.
-    """
+    """Refuse, before allocating, a batch whose step would not fit in memory: the contact forces' (N, pairs) table
+    and (E, N, pairs) float64 temporary grow with the cube of the agent count."""
     pairs = num_agents * (num_agents - 1) // 2
     needed = 8 * num_agents * pairs * (1 + num_envs) + 4 * num_envs * num_agents * obs_dim + 64 * num_envs * pairs
-    available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    available = memory_bytes()
     if needed > available:
         raise ValueError(
             f"num_agents={num_agents} with num_envs={num_envs} needs about {needed / 2**30:.3g} GiB to step (the "
@@ -185,9 +164,9 @@ class MPEEnv(BatchedEnv):
         if render_mode not in _RENDER_MODES:
             raise ValueError(f"render_mode must be one of {_RENDER_MODES}, got {render_mode!r}")
         self.task = task
-        self.num_envs = _check_int("num_envs", num_envs, 1)
-        self.num_agents = _check_int("num_agents", num_agents, _MIN_AGENTS[task], f" for {task}")
-        self.episode_length = _check_int("episode_length", episode_length, 1)
+        self.num_envs = check_int("num_envs", num_envs, 1)
+        self.num_agents = check_int("num_agents", num_agents, _MIN_AGENTS[task], f" for {task}")
+        self.episode_length = check_int("episode_length", episode_length, 1)
         self.vision = _DEFAULT_VISION[task] if vision is None else _check_float("vision", vision, True, True)
         self.collision_penalty = _check_float("collision_penalty", collision_penalty, False)
         self.success_threshold = _check_float("success_threshold", success_threshold, True)
@@ -221,14 +200,6 @@ class MPEEnv(BatchedEnv):
 
             check_human_display()
 
-    def observation_space(self, agent: str) -> gymnasium.Space:
-        return self._observation_space
-
-    def action_space(self, agent: str) -> gymnasium.Space:
-        return self._action_space
-
-    # --- reset ----------------------------------------------------------------------------------------------------
-
     def _reseed(self, seed: int | None) -> None:
         # One stream per copy, spawned from one seed: copy i's episodes do not depend on num_envs, so copy 0 of a
         # batch replays the single-copy parallel_env with the same seed.
@@ -236,8 +207,6 @@ class MPEEnv(BatchedEnv):
         self._rngs = [np.random.default_rng(child) for child in children]
 
     def _reset(self, env_mask: np.ndarray, seed: int | None):
-        if env_mask.shape != (self.num_envs,):
-            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
         if seed is not None or self._rngs is None:
             self._reseed(seed)
         copies = np.flatnonzero(env_mask)
@@ -259,13 +228,9 @@ class MPEEnv(BatchedEnv):
         self.t[copies] = 0
         return self.observe(), {}
 
-    # --- step -----------------------------------------------------------------------------------------------------
-
     def _pair_offsets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(dx, dy, dist)`` of every agent pair i < j, each (E, P), with dx = x_i - x_j.
-
-        Components are kept apart because numpy reduces a trailing axis of length 2 slowly.
-        """
+        """``(dx, dy, dist)`` of every agent pair i < j, each (E, P), dx = x_i - x_j (apart: numpy reduces a trailing
+        axis of length 2 slowly)."""
         x, y = self.positions[..., 0], self.positions[..., 1]
         dx = x[:, self._pair_i] - x[:, self._pair_j]
         dy = y[:, self._pair_i] - y[:, self._pair_j]
@@ -310,8 +275,6 @@ class MPEEnv(BatchedEnv):
         agents = self.possible_agents
         obs = self.observe()
         return obs, {a: reward for a in agents}, {a: never for a in agents}, {a: truncated for a in agents}, infos
-
-    # --- quantities of the current state ---------------------------------------------------------------------------
 
     def targets(self) -> np.ndarray:
         """The points the agents should cover, (E, N, 2): landmarks, points on the line, or points on the circle."""
@@ -392,16 +355,8 @@ class MPEEnv(BatchedEnv):
 
     def state(self) -> np.ndarray:
         """Global state of every copy, (E, 4N + 2L) float32: all positions, all velocities, all landmarks."""
-        return np.concatenate(
-            [
-                self.positions.reshape(self.num_envs, -1),
-                self.velocities.reshape(self.num_envs, -1),
-                self.landmarks.reshape(self.num_envs, -1),
-            ],
-            axis=1,
-        ).astype(np.float32)
-
-    # --- rendering ------------------------------------------------------------------------------------------------
+        parts = (self.positions, self.velocities, self.landmarks)
+        return np.concatenate([part.reshape(self.num_envs, -1) for part in parts], axis=1).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
         """Copy 0 as an (H, W, 3) uint8 image ("rgb_array"), or shown in a matplotlib window ("human")."""

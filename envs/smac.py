@@ -9,21 +9,11 @@ Two backends give the same interface:
 
 ``backend="auto"`` takes sc2 when a usable install is found and smax otherwise, and prints which it took.
 
-The contract (both backends; docs/envs/smac.md has the full text):
-
-- agents ``agent_0 .. agent_{n-1}`` (the allied units); observations float32 ``(obs_dim,)`` per agent;
-- per-agent info ``action_mask`` (int8 0/1, ``(n_actions,)``, the PettingZoo/Gymnasium convention that
-  ``action_space(a).sample(mask=...)`` takes) and ``alive`` describing the returned observation;
-- per-env info ``battle_won``: the episode ended with every enemy dead and an ally alive;
-- per-agent info ``final_alive`` (steps only): who was alive after the step, which VectorEnv keeps for a finished
-  copy when it replaces ``alive`` with the next episode's;
-- ``state()``: the global state ``(num_envs, state_dim)``; the reward is the shared team reward;
-- a dead agent stays in the episode until it ends; its mask allows exactly one action (`dead_action`: SMAX's stop,
-  SC2's no-op), so policy ratios and KL stay defined; `alive` lets learners leave dead agents out of their losses;
-- actions the mask forbids raise a ValueError (SMAC itself asserts on them) unless ``check_action_mask=False``;
-- the time limit is a truncation; a battle decided (either side wiped out) is a termination;
-- ``get_state()`` / ``set_state()`` save and restore every copy mid-episode on smax (numpy arrays, picklable);
-  sc2 raises NotImplementedError (StarCraft II cannot save a running game).
+The contract (docs/envs/smac.md has it in full): agents ``agent_0 ..`` (the allies), float32 observations, the
+shared team reward, per-agent infos ``action_mask`` (int8), ``alive`` and ``final_alive`` (steps), per-env info
+``battle_won``, ``state()`` for centralised critics; a dead agent stays with exactly one legal action
+(`dead_action`); masked-out actions raise unless ``check_action_mask=False``; the time limit truncates, a decided
+battle terminates; ``get_state``/``set_state`` on smax only (StarCraft II cannot save a running game).
 """
 
 from __future__ import annotations
@@ -41,7 +31,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult
+from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult, check_int
 
 BACKENDS = ("auto", "smax", "sc2")
 SMAX_INSTALL = 'pip install "jax>=0.4.25" flax chex jaxtyping && pip install --no-deps jaxmarl==0.2.0'
@@ -53,9 +43,6 @@ SMAC_MAPS_WITH_MEDIVACS = ("MMM", "MMM2")
 
 class StarCraft2NotFoundError(RuntimeError):
     """The sc2 backend was asked for, but SMAC, StarCraft II or the SMAC maps are missing."""
-
-
-# --- detecting a real SMAC install ----------------------------------------------------------------------------------
 
 
 def sc2_path() -> Path:
@@ -88,11 +75,8 @@ def _smac_problem() -> str | None:
 
 
 def sc2_problems(map_name: str | None = None) -> list[str]:
-    """Everything that keeps the sc2 backend from running `map_name` here; empty when a real install is found.
-
-    Checks the StarCraft II binary (``$SC2PATH/Versions/Base*/SC2_x64``), the SMAC map file
-    (``$SC2PATH/Maps/SMAC_Maps/<map>.SC2Map``) and that ``smac`` is oxwhirl/smac (not PyPI's optimiser).
-    """
+    """Everything that keeps the sc2 backend from running `map_name` here (the StarCraft II binary, the SMAC map
+    file, oxwhirl/smac importable); empty when a real install is found."""
     problems = []
     root = sc2_path()
     if not any((root / "Versions").glob("Base*/SC2_x64")):
@@ -110,6 +94,21 @@ def sc2_problems(map_name: str | None = None) -> list[str]:
     return problems
 
 
+def _check_sc2_map(map_name: str, error: type[Exception]) -> None:
+    """A ValueError for a map SMAC's registry lacks, else `error` listing what the install is missing, if anything."""
+    registry = None
+    if _smac_problem() is None:
+        try:
+            registry = importlib.import_module("smac.env.starcraft2.maps.smac_maps").get_smac_map_registry()
+        except (ImportError, AttributeError):  # layout of another SMAC release: StarCraft2Env will check the name
+            pass
+    if registry is not None and map_name not in registry:
+        raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
+    problems = sc2_problems(map_name)
+    if problems:
+        raise error(_sc2_help(problems))
+
+
 def _sc2_help(problems: list[str]) -> str:
     lines = "\n".join(f"  - {p}" for p in problems)
     return (
@@ -120,15 +119,6 @@ def _sc2_help(problems: list[str]) -> str:
         f"(3) the SMAC maps {SMAC_MAPS_DOWNLOAD} unzipped into $SC2PATH/Maps. Without StarCraft II, use "
         f"backend='smax' (JaxMARL's SMAX; its results are not comparable to SC2's). See docs/envs/smac.md."
     )
-
-
-# --- the shared contract --------------------------------------------------------------------------------------------
-
-
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _check_backend_kwargs(backend_kwargs: dict[str, Any], valid: set[str], managed: dict[str, str], what: str) -> None:
@@ -244,16 +234,9 @@ class SMACEnvBase(BatchedEnv):
         )
 
 
-# --- backend "smax": JaxMARL's SMAX, every copy in one jitted call ----------------------------------------------------
-
-
 def _import_smax():
-    """Import JaxMARL's SMAX package, keeping the process's stdout and stderr as they were.
-
-    jaxmarl prints banner lines on import, and its MABrax module (imported with every JaxMARL environment) sets
-    ``sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__``, which would silently undo any redirection in place
-    (pytest's capture, a logger's). So the import runs with all four streams pointed at a buffer, then restores them.
-    """
+    """Import JaxMARL's SMAX quietly: jaxmarl prints banners, and its MABrax module resets ``sys.stdout, sys.stderr
+    = sys.__stdout__, sys.__stderr__`` (undoing pytest's or a logger's redirection), so all four point at a buffer."""
     if "jaxmarl.environments.smax" in sys.modules:
         return sys.modules["jaxmarl.environments.smax"]
     if importlib.util.find_spec("jaxmarl") is None:
@@ -404,7 +387,7 @@ class SMAXEnv(SMACEnvBase):
         import jax
         import jax.numpy as jnp
 
-        num_envs = _check_int("num_envs", num_envs, 1)
+        num_envs = check_int("num_envs", num_envs, 1)
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (SMAX rendering is not wrapped), got {render_mode!r}")
         smax = _import_smax()
@@ -412,7 +395,7 @@ class SMAXEnv(SMACEnvBase):
         valid = set(inspect.signature(smax.SMAX.__init__).parameters) | {"enemy_shoots", "attack_mode"}
         _check_backend_kwargs(smax_kwargs, valid - {"self"}, _SMAX_MANAGED, "SMAX (HeuristicEnemySMAX)")
         default_limit = inspect.signature(smax.SMAX.__init__).parameters["max_steps"].default
-        self.episode_limit = default_limit if episode_limit is None else _check_int("episode_limit", episode_limit, 1)
+        self.episode_limit = default_limit if episode_limit is None else check_int("episode_limit", episode_limit, 1)
         self.map_name = map_name
         self.check_action_mask = bool(check_action_mask)
         self._core = _smax_core(map_name, smax_kwargs)
@@ -431,23 +414,15 @@ class SMAXEnv(SMACEnvBase):
 
     def _seed_keys(self, seed: int):
         # SeedSequence takes any non-negative integer; jax.random.PRNGKey would silently truncate seeds >= 2**32
-        base = np.random.SeedSequence(_check_int("seed", seed, 0)).generate_state(2).astype(np.uint32)
+        base = np.random.SeedSequence(check_int("seed", seed, 0)).generate_state(2).astype(np.uint32)
         return self._core.copy_keys(self._jnp.asarray(base), self._copy_index)
 
     def _reset(self, env_mask: np.ndarray, seed: int | None):
-        if env_mask.shape != (self.num_envs,):
-            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
         if seed is not None:
             self._keys = self._seed_keys(seed)
         self._keys, self._states, out = self._core.reset(self._keys, self._states, self._jnp.asarray(env_mask))
-        obs, state, mask, alive = self._jax.device_get(out)
-        rows = env_mask
-        self._obs[rows], self._state[rows], self._mask[rows], self._alive[rows] = (
-            obs[rows],
-            state[rows],
-            mask[rows],
-            alive[rows],
-        )
+        for mine, new in zip((self._obs, self._state, self._mask, self._alive), self._jax.device_get(out), strict=True):
+            mine[env_mask] = new[env_mask]
         self._running |= env_mask
         return self._agent_obs(), self._infos(np.zeros(self.num_envs, dtype=bool))
 
@@ -463,11 +438,7 @@ class SMAXEnv(SMACEnvBase):
         return self._step_result(np.asarray(reward), np.asarray(terminated), np.asarray(truncated), np.asarray(won))
 
     def get_state(self) -> dict[str, Any]:
-        """Every copy's SMAX state, PRNG key and last observation, as numpy arrays (picklable without jax).
-
-        With it a checkpoint resumes mid-episode: the step counters live in the SMAX state, the random streams in
-        the keys. `set_state` restores it into an env built with the same map, `num_envs` and episode limit.
-        """
+        """Every copy's SMAX state (with its step counter), PRNG key and last observation, as numpy arrays."""
         leaves = self._jax.tree_util.tree_flatten_with_path(self._states)[0]
         return {
             "backend": self.backend,
@@ -522,8 +493,6 @@ class SMAXEnv(SMACEnvBase):
         self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
 
 
-# --- backend "sc2": oxwhirl/smac's StarCraft2Env, one game per copy -------------------------------------------------
-
 _SC2_MANAGED = {
     "map_name": "pass map_name to the factory",
     "seed": "pass seed to the factory or to reset()",
@@ -533,7 +502,7 @@ _SC2_MANAGED = {
 
 def _copy_seeds(seed: int, num_envs: int) -> list[int]:
     """Per-copy game seeds; copy i's depends only on (seed, i)."""
-    seed = _check_int("seed", seed, 0)
+    seed = check_int("seed", seed, 0)
     return [int(c.generate_state(1)[0] & 0x7FFFFFFF) for c in np.random.SeedSequence(seed).spawn(num_envs)]
 
 
@@ -558,19 +527,11 @@ class SC2Env(SMACEnvBase):
         render_mode: str | None = None,
         **sc2_kwargs: Any,
     ):
-        num_envs = _check_int("num_envs", num_envs, 1)
+        num_envs = check_int("num_envs", num_envs, 1)
         if render_mode is not None:
             raise ValueError(f"render_mode must be None (StarCraft II rendering is not wrapped), got {render_mode!r}")
-        smac_problem = _smac_problem()
-        if smac_problem is not None:
-            raise StarCraft2NotFoundError(_sc2_help([smac_problem]))
+        _check_sc2_map(map_name, StarCraft2NotFoundError)
         starcraft2_env = importlib.import_module("smac.env").StarCraft2Env
-        registry = self._map_registry()
-        if registry is not None and map_name not in registry:
-            raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
-        problems = sc2_problems(map_name)
-        if problems:
-            raise StarCraft2NotFoundError(_sc2_help(problems))
         valid = set(inspect.signature(starcraft2_env.__init__).parameters) - {"self"}
         _check_backend_kwargs(sc2_kwargs, valid, _SC2_MANAGED, "SMAC's StarCraft2Env")
         self.map_name = map_name
@@ -581,7 +542,7 @@ class SC2Env(SMACEnvBase):
         self._pending_seeds: list[int | None] = [None] * num_envs
         info = self._envs[0].get_env_info()
         if episode_limit is not None:
-            episode_limit = _check_int("episode_limit", episode_limit, 1)
+            episode_limit = check_int("episode_limit", episode_limit, 1)
             for env in self._envs:
                 env.episode_limit = episode_limit  # StarCraft2Env reads this attribute at every step
         self.episode_limit = int(info["episode_limit"]) if episode_limit is None else episode_limit
@@ -595,13 +556,6 @@ class SC2Env(SMACEnvBase):
         )
         self._episode_limit_override = episode_limit
 
-    @staticmethod
-    def _map_registry() -> dict | None:
-        try:
-            return importlib.import_module("smac.env.starcraft2.maps.smac_maps").get_smac_map_registry()
-        except (ImportError, AttributeError):  # layout of another SMAC release: StarCraft2Env will check the name
-            return None
-
     def _observe(self, i: int) -> None:
         env = self._envs[i]
         self._obs[i] = np.asarray(env.get_obs(), dtype=np.float32)
@@ -610,8 +564,6 @@ class SC2Env(SMACEnvBase):
         self._alive[i] = ~self._mask[i, :, 0]  # SMAC offers the no-op to dead agents only
 
     def _reset(self, env_mask: np.ndarray, seed: int | None):
-        if env_mask.shape != (self.num_envs,):
-            raise ValueError(f"env_mask must have shape ({self.num_envs},), got {env_mask.shape}")
         if seed is not None:
             # a game takes its seed at launch: masked copies restart now, the others at their next reset
             self._pending_seeds = list(_copy_seeds(seed, self.num_envs))
@@ -660,9 +612,6 @@ class SC2Env(SMACEnvBase):
             env.close()
 
 
-# --- factories --------------------------------------------------------------------------------------------------------
-
-
 class SMACParallelEnv(ParallelView):
     """The PettingZoo ParallelEnv of one copy (the same code as the batched env), with `backend` and `state_space`."""
 
@@ -708,12 +657,7 @@ def check_map(map_name: str, backend: str = "auto") -> str:
     if chosen == "smax":
         _check_smax_map(map_name)
         return chosen
-    registry = SC2Env._map_registry() if _smac_problem() is None else None
-    if registry is not None and map_name not in registry:
-        raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
-    problems = sc2_problems(map_name)
-    if problems:
-        raise ValueError(_sc2_help(problems))
+    _check_sc2_map(map_name, ValueError)
     return chosen
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,21 +21,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_seed, restore_rng
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    """`value` if it is an integer >= `minimum` (not a bool or a float), else a ValueError naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
-
-
-def _memory_bytes() -> int:
-    """This machine's physical memory (what a table must fit in)."""
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, memory_bytes, restore_rng
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,8 +60,7 @@ class StochasticGame:
         worst = np.abs(row_sums - 1.0).max()
         if worst > 1e-4:
             raise ValueError(f"every transition row P(.|s, a) must sum to 1; the worst row sums to 1 {worst:+.2e}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int | np.integer) or self.horizon < 1:
-            raise ValueError(f"horizon (episode length) must be >= 1, got {self.horizon!r}")
+        check_int("horizon (episode length)", self.horizon, 1)
 
     @property
     def num_states(self) -> int:
@@ -104,8 +88,6 @@ class StochasticGame:
         """Transition as ``(S, J, S)`` over joint actions (a view)."""
         return self.transition.reshape(self.num_states, -1, self.num_states)
 
-    # --- construction -------------------------------------------------------------------------------------------
-
     @classmethod
     def from_arrays(cls, reward: np.ndarray, transition: np.ndarray, horizon: int | None = None) -> StochasticGame:
         """A game from given tables (validated); `horizon` defaults to the number of states."""
@@ -114,11 +96,8 @@ class StochasticGame:
 
     @classmethod
     def from_npz(cls, path: str | Path, horizon: int | None = None) -> StochasticGame:
-        """Load a game saved with arrays ``reward`` and ``transition`` (e.g. the DPO authors' 30-state game).
-
-        Anything wrong with the file (not there, not an .npz archive, truncated, arrays missing or of the wrong
-        shape, type or values) raises a ValueError naming the file and the problem.
-        """
+        """Load a game saved with arrays ``reward`` and ``transition`` (e.g. the DPO authors' 30-state game); anything
+        wrong with the file raises a ValueError naming the file and the problem."""
         name = repr(str(path))
         if not Path(path).is_file():
             raise ValueError(f"game file {name} does not exist (or is not a file)")
@@ -149,33 +128,27 @@ class StochasticGame:
         cls, seed: int = 0, num_states: int = 100, num_agents: int = 6, num_actions: int = 5, horizon: int | None = None
     ) -> StochasticGame:
         """A random game as the DPO authors generate it: rewards U[-5, 5], rows softmax(U[0, 4) logits), float32.
-
-        Cached per process, so asking twice for the same game returns the same tables.
-        """
-        seed = _check_int("seed", seed, 0)
-        num_states = _check_int("num_states", num_states, 1)
-        num_agents = _check_int("num_agents", num_agents, 1)
-        num_actions = _check_int("num_actions", num_actions, 2)
-        horizon = num_states if horizon is None else _check_int("horizon (episode length)", horizon, 1)
+        Cached per process, so asking twice for the same game returns the same tables."""
+        seed = check_int("seed", seed, 0)
+        num_states = check_int("num_states", num_states, 1)
+        num_agents = check_int("num_agents", num_agents, 1)
+        num_actions = check_int("num_actions", num_actions, 2)
+        horizon = num_states if horizon is None else check_int("horizon (episode length)", horizon, 1)
         # the float32 transition table (S, A^N, S), in log2 so that absurd sizes cost nothing to estimate
         log2_bytes = 2 + 2 * math.log2(num_states) + num_agents * math.log2(num_actions)
-        if log2_bytes > math.log2(_memory_bytes()):
+        if log2_bytes > math.log2(memory_bytes()):
             gib = 2.0 ** (log2_bytes - 30) if log2_bytes < 1000 else math.inf
             raise ValueError(
                 f"num_states={num_states}, num_agents={num_agents}, num_actions={num_actions} need a transition table "
                 f"of S^2 * A^N float32 = {gib:.3g} GiB, more than this machine's "
-                f"{_memory_bytes() / 2**30:.0f} GiB; use fewer agents, actions or states"
+                f"{memory_bytes() / 2**30:.0f} GiB; use fewer agents, actions or states"
             )
         return _generate_cached(seed, num_states, num_agents, num_actions, horizon)
 
-    # --- exact analysis -----------------------------------------------------------------------------------------
-
     def optimal_return(self) -> tuple[float, np.ndarray]:
-        """Global optimum of the undiscounted `horizon`-step return from state 0, by dynamic programming.
-
-        Returns ``(J*, policy)`` where ``policy[t, s]`` is an optimal joint action index at step t in state s. The
-        optimum may need time-dependent joint actions, so stationary per-agent policies can fall short of it.
-        """
+        """Global optimum of the undiscounted `horizon`-step return from state 0, by dynamic programming: ``(J*,
+        policy)``, ``policy[t, s]`` an optimal joint action (time-dependent: stationary per-agent policies may fall
+        short of J*)."""
         reward, transition = self.flat_reward.astype(np.float64), self.flat_transition
         value = np.zeros(self.num_states)
         policy = np.zeros((self.horizon, self.num_states), dtype=np.int64)
@@ -198,11 +171,8 @@ class StochasticGame:
         return joint
 
     def policy_return(self, agent_policies: np.ndarray) -> float:
-        """Exact expected undiscounted return from state 0 of independent per-agent policies.
-
-        `agent_policies` is ``(N, S, A)`` (stationary, as the learners' policies on one-hot states are) or
-        ``(horizon, N, S, A)`` (time-dependent).
-        """
+        """Exact expected undiscounted return from state 0 of independent per-agent policies, ``(N, S, A)``
+        (stationary) or ``(horizon, N, S, A)`` (time-dependent)."""
         joint = self.joint_policy(agent_policies)
         if joint.ndim == 3 and joint.shape[0] != self.horizon:
             raise ValueError(f"a time-dependent policy needs {self.horizon} steps, got {joint.shape[0]}")
@@ -250,12 +220,12 @@ class StochasticGameEnv(BatchedEnv):
         if not isinstance(game, StochasticGame):
             raise TypeError(f"game must be a StochasticGame, got {type(game).__name__}")
         self.game = game
-        self.num_envs = _check_int("num_envs", num_envs, 1)
+        self.num_envs = check_int("num_envs", num_envs, 1)
         step_bytes = 16 * self.num_envs * game.num_states  # the one-hot observations and the transition rows' cdf
-        if step_bytes > _memory_bytes():
+        if step_bytes > memory_bytes():
             raise ValueError(
                 f"num_envs={num_envs} copies of a {game.num_states}-state game need about {step_bytes / 2**30:.3g} GiB "
-                f"per step, more than this machine's {_memory_bytes() / 2**30:.0f} GiB; use fewer copies"
+                f"per step, more than this machine's {memory_bytes() / 2**30:.0f} GiB; use fewer copies"
             )
         self.possible_agents = [f"agent_{i}" for i in range(game.num_agents)]
         self._observation_space = gymnasium.spaces.Box(0.0, 1.0, (game.num_states,), dtype=np.float32)
@@ -265,12 +235,6 @@ class StochasticGameEnv(BatchedEnv):
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.rng = np.random.default_rng()
 
-    def observation_space(self, agent: str) -> gymnasium.Space:
-        return self._observation_space
-
-    def action_space(self, agent: str) -> gymnasium.Space:
-        return self._action_space
-
     def _observe(self) -> dict[str, np.ndarray]:
         one_hot = np.zeros((self.num_envs, self.game.num_states), dtype=np.float32)
         one_hot[np.arange(self.num_envs), self.states] = 1.0
@@ -278,7 +242,7 @@ class StochasticGameEnv(BatchedEnv):
 
     def _reset(self, env_mask, seed):
         if seed is not None:
-            self.rng = np.random.default_rng(check_seed(seed))
+            self.rng = np.random.default_rng(seed)
         self.states[env_mask] = 0
         self.t[env_mask] = 0
         return self._observe(), {}
@@ -290,14 +254,13 @@ class StochasticGameEnv(BatchedEnv):
         draws = self.rng.random(self.num_envs)[:, None] * cdf[:, -1:]
         self.states = np.minimum((cdf <= draws).sum(axis=1), self.game.num_states - 1)
         self.t += 1
+        agents, never = self.possible_agents, np.zeros(self.num_envs, dtype=bool)
         truncated = self.t >= self.game.horizon
-        never = np.zeros(self.num_envs, dtype=bool)
-        rewards = {a: team_reward for a in self.possible_agents}
         return (
             self._observe(),
-            rewards,
-            {a: never for a in self.possible_agents},
-            {a: truncated for a in self.possible_agents},
+            dict.fromkeys(agents, team_reward),
+            dict.fromkeys(agents, never),
+            dict.fromkeys(agents, truncated),
             {},
         )
 
@@ -329,17 +292,6 @@ class StochasticGameEnv(BatchedEnv):
         return self._observe()[self.possible_agents[0]]
 
 
-def _make_game(game: StochasticGame | None, game_path: str | None, **generate_kwargs) -> StochasticGame:
-    if game is not None and game_path is not None:
-        raise ValueError("pass either game or game_path, not both")
-    if game is not None:
-        return game
-    if game_path is not None:
-        horizon = generate_kwargs.get("horizon")
-        return StochasticGame.from_npz(game_path, None if horizon is None else _check_int("horizon", horizon, 1))
-    return StochasticGame.generate(**generate_kwargs)
-
-
 def batched_env(
     num_envs: int,
     game: StochasticGame | None = None,
@@ -351,15 +303,12 @@ def batched_env(
     horizon: int | None = None,
 ) -> StochasticGameEnv:
     """`num_envs` copies of a game: a given one, one loaded from `game_path`, or one generated from `seed`."""
-    game = _make_game(
-        game,
-        game_path,
-        seed=seed,
-        num_states=num_states,
-        num_agents=num_agents,
-        num_actions=num_actions,
-        horizon=horizon,
-    )
+    if game is not None and game_path is not None:
+        raise ValueError("pass either game or game_path, not both")
+    if game_path is not None:
+        game = StochasticGame.from_npz(game_path, None if horizon is None else check_int("horizon", horizon, 1))
+    elif game is None:
+        game = StochasticGame.generate(seed, num_states, num_agents, num_actions, horizon)
     return StochasticGameEnv(game, num_envs)
 
 

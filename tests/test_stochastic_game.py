@@ -135,7 +135,7 @@ def test_loader_rejects_bad_horizon_and_incomplete_npz(tmp_path):
     np.savez(path, reward=game.reward)
     with pytest.raises(ValueError, match="lacks the arrays \\['transition'\\]"):
         StochasticGame.from_npz(path)
-    with pytest.raises(ValueError, match="num_actions must be >= 2"):
+    with pytest.raises(ValueError, match="num_actions must be an integer >= 2"):
         StochasticGame.generate(num_actions=1)
     with pytest.raises(ValueError, match="either game or game_path"):
         stochastic_game.batched_env(num_envs=1, game=game, game_path=str(path))
