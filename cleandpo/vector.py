@@ -74,10 +74,8 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected integers in [0, {space.n})")
             bad = (action < space.start) | (action >= space.start + space.n)
             if bad.any():
-                raise ValueError(
-                    f"action {action[bad][0]} of {agent!r} is outside its action space "
-                    f"[{space.start}, {space.start + space.n - 1}]"
-                )
+                low, high = space.start, space.start + space.n - 1
+                raise ValueError(f"action {action[bad][0]} of {agent!r} is outside its action space [{low}, {high}]")
         elif isinstance(space, gymnasium.spaces.Box):
             expected = (num_envs, *space.shape)
             if action.shape != expected:
@@ -249,14 +247,10 @@ def stack_agent_infos(
                 stacked[key][agent] = np.stack(
                     [np.asarray(info.get(agent, no_info).get(key, all_legal)) for info in infos_per_env]
                 )
-        elif sample.ndim == 0:  # scalars (most infos): one array construction instead of a stack of 0-d arrays
-            fill = sample.dtype.type(0)
+        else:  # scalars (most infos) in one array construction, with numpy's promotion as a stack would give
+            fill = sample.dtype.type(0) if sample.ndim == 0 else np.zeros_like(sample)
             values = [info.get(first_agent, no_info).get(key, fill) for info in infos_per_env]
-            stacked[key] = np.array(values)  # numpy's promotion, as stacking the 0-d arrays would give
-        else:
-            fill = np.zeros_like(sample)
-            values = [np.asarray(info.get(first_agent, no_info).get(key, fill)) for info in infos_per_env]
-            stacked[key] = np.stack(values)
+            stacked[key] = np.array(values) if sample.ndim == 0 else np.stack([np.asarray(v) for v in values])
     return stacked
 
 
@@ -295,21 +289,14 @@ class LoopedParallelEnv(BatchedEnv):
     def _step(self, actions):
         agents = self.possible_agents
         rows = zip(*(actions[a] for a in agents), strict=True)  # copy i's action of every agent
-        per_copy_actions = [dict(zip(agents, row, strict=True)) for row in rows]
-        rewards_per_env, terms_per_env, truncs_per_env, infos_per_env = [], [], [], []
-        for i, env in enumerate(self.envs):
-            self._last_obs[i], reward, term, trunc, info = env.step(per_copy_actions[i])
-            rewards_per_env.append(reward)
-            terms_per_env.append(term)
-            truncs_per_env.append(trunc)
-            infos_per_env.append(info)
-        everywhere = np.ones(self.num_envs, dtype=bool)
+        steps = [env.step(dict(zip(agents, row, strict=True))) for env, row in zip(self.envs, rows, strict=True)]
+        self._last_obs, rewards, terms, truncs, infos = (list(part) for part in zip(*steps, strict=True))
         return (
             self._stack_obs(),
-            {a: np.array([r[a] for r in rewards_per_env], dtype=np.float32) for a in agents},
-            {a: np.array([t[a] for t in terms_per_env], dtype=bool) for a in agents},
-            {a: np.array([t[a] for t in truncs_per_env], dtype=bool) for a in agents},
-            stack_agent_infos(infos_per_env, everywhere, agents, self.action_space),
+            {a: np.array([r[a] for r in rewards], dtype=np.float32) for a in agents},
+            {a: np.array([t[a] for t in terms], dtype=bool) for a in agents},
+            {a: np.array([t[a] for t in truncs], dtype=bool) for a in agents},
+            stack_agent_infos(infos, np.ones(self.num_envs, dtype=bool), agents, self.action_space),
         )
 
     def _stack_obs(self) -> AgentArrays:

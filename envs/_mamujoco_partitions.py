@@ -1,10 +1,8 @@
 """Joint graphs and agent partitions of the multi-agent MuJoCo tasks (data only; `mamujoco.py` builds on it).
 
-Nodes are the actuated hinge joints, named as in the Gymnasium v5 XML files; the actuator a node drives and the
-qpos/qvel addresses it reads are looked up from the MuJoCo model by joint name, never hard-coded, so a node always
-reads its own joint. Hyperedges are cliques of joints (a pair is an ordinary edge), as in Gymnasium-Robotics'
-``mamujoco_v1``; the partitions built in there keep its joints and local action order, and the paper's extra
-partitions (HalfCheetah 3x2, Walker2d 3x2, Ant 8x1, Humanoid 17x1) group the actuators contiguously in actuator order.
+Nodes are the actuated hinge joints by their v5 XML names (addresses are looked up in the model by name); hyperedges
+are cliques of joints, as in Gymnasium-Robotics' ``mamujoco_v1``, whose partitions keep its local action order; the
+paper's extra ones (HalfCheetah 3x2, Walker2d 3x2, Ant 8x1, Humanoid 17x1) group actuators in actuator order.
 """
 
 from __future__ import annotations

@@ -106,10 +106,7 @@ class MaMuJoCoEnv(ParallelEnv):
         limit = gym_kwargs.get("max_episode_steps")
         if limit is not None and (type(limit) is bool or not isinstance(limit, int | np.integer) or -1 != limit < 1):
             raise ValueError(f"max_episode_steps must be an integer >= 1 (or -1: no limit), got {limit!r}")
-        if render_mode == "human":
-            _check_display()
-        if render_mode in ("rgb_array", "depth_array"):
-            _select_headless_gl()
+        _prepare_display(render_mode)
         self.render_mode = render_mode
         self._gym_kwargs = dict(gym_kwargs)
         wrapped = gymnasium.make(f"{scenario}-v5", render_mode=render_mode, **gym_kwargs)
@@ -137,7 +134,6 @@ class MaMuJoCoEnv(ParallelEnv):
         for agent, joints in self.agent_joints.items():
             ids = [joint_info[joint][0] for joint in joints]
             self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
-        self._all_false = dict.fromkeys(self.possible_agents, False)
         self._agent_set = set(self.possible_agents)
         self._action_checks = [(agent, space.shape) for agent, space in self._action_spaces.items()]
 
@@ -211,19 +207,7 @@ class MaMuJoCoEnv(ParallelEnv):
             for name in self._source_names
             if name in bounds
         ]
-        self._bind_sources()
         return np.asarray([offsets[name] + element for name, element in elements], np.intp)
-
-    def _bind_sources(self) -> None:
-        """Cache flat views of the MuJoCo data arrays (they alias MuJoCo's memory, so they stay current)."""
-        data = self.gym_env.data
-        self._sources = []
-        for name in self._source_names:
-            array = getattr(data, name)
-            flat = array.reshape(-1)
-            if not np.shares_memory(flat, array):
-                raise RuntimeError(f"MuJoCo data.{name} is not contiguous; cannot gather from it without copying")
-            self._sources.append(flat)
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._observation_spaces[agent]
@@ -241,8 +225,6 @@ class MaMuJoCoEnv(ParallelEnv):
         return self._observe(state), dict.fromkeys(self.agents, info)
 
     def _after_reset(self, state: np.ndarray) -> None:
-        if self.observation_mode == "obsk" and self._source_names:
-            self._bind_sources()  # in case the gymnasium env replaced its MjData
         self.elapsed_steps = 0
         self._state = state
         self.agents = list(self.possible_agents)
@@ -252,18 +234,8 @@ class MaMuJoCoEnv(ParallelEnv):
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
         agents = self.agents  # every agent is live until the episode ends, so these are possible_agents
         state, reward, terminated, truncated, info = self.step_global(self.global_action(actions))
-        if terminated or truncated:
-            terminations = dict.fromkeys(agents, terminated)
-            truncations = dict.fromkeys(agents, truncated)
-        else:
-            terminations, truncations = self._all_false.copy(), self._all_false.copy()
-        return (
-            self._observe(state),
-            dict.fromkeys(agents, reward),
-            terminations,
-            truncations,
-            dict.fromkeys(agents, info),
-        )
+        terms, truncs = dict.fromkeys(agents, terminated), dict.fromkeys(agents, truncated)
+        return self._observe(state), dict.fromkeys(agents, reward), terms, truncs, dict.fromkeys(agents, info)
 
     def step_global(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         """One v5 step with the whole robot's action as `global_action` makes it (not checked again): the v5
@@ -313,7 +285,7 @@ class MaMuJoCoEnv(ParallelEnv):
     def _gathered(self, state: np.ndarray) -> np.ndarray:
         """Every agent's obsk observation, concatenated in agent order (`_obs_slices` cut it apart)."""
         if self._source_names:
-            state = np.concatenate(self._sources)
+            state = np.concatenate([getattr(self.gym_env.data, name).ravel() for name in self._source_names])
             for start, stop, low, high in self._clips:
                 segment = state[start:stop]
                 np.clip(segment, low, high, out=segment)
@@ -618,11 +590,8 @@ def _check_categories(what: str, level: Any, valid: Sequence[str], scenario: str
 
 
 def _state_blocks(unwrapped: Any, state_dim: int) -> dict[str, tuple[int, int]]:
-    """Where each MuJoCo data array sits in the v5 observation: name -> (start, first flat element it holds).
-
-    Every v5 block is the tail of its flattened array (qpos without the skipped root coordinates, cinert[1:], ...),
-    as the v5 ``observation_structure`` sizes tell. Empty if the env does not describe a layout that adds up.
-    """
+    """Where each MuJoCo data array sits in the v5 observation: name -> (start, first flat element it holds); each
+    block is the tail of its array (v5's ``observation_structure`` sizes), {} for a layout that does not add up."""
     structure = getattr(unwrapped, "observation_structure", None)
     if not structure:
         return {}
@@ -668,21 +637,15 @@ def _finite_array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
     return array
 
 
-def _headless() -> bool:
-    """Linux without an X11 or Wayland display (where glfw cannot open a window)."""
-    return sys.platform.startswith("linux") and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
-
-
-def _check_display() -> None:
-    """render_mode="human" opens a glfw window; without a display glfw aborts the process (SIGABRT), so refuse here."""
-    if _headless():
+def _prepare_display(render_mode: str | None) -> None:
+    """On Linux without X11 or Wayland glfw cannot open a window (it aborts the process with SIGABRT): refuse "human"
+    there, and select EGL for the offscreen modes unless MUJOCO_GL is set."""
+    env = os.environ
+    if not sys.platform.startswith("linux") or env.get("DISPLAY") or env.get("WAYLAND_DISPLAY") or not render_mode:
+        return
+    if render_mode == "human":
         raise RuntimeError(
             "render_mode='human' needs a display (DISPLAY or WAYLAND_DISPLAY is unset); use render_mode='rgb_array' "
             "and save the frames instead"
         )
-
-
-def _select_headless_gl() -> None:
-    """Offscreen rendering on a Linux machine without a display needs EGL (or OSMesa); glfw would fail there."""
-    if _headless() and "MUJOCO_GL" not in os.environ:
-        os.environ["MUJOCO_GL"] = "egl"
+    env.setdefault("MUJOCO_GL", "egl")

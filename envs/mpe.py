@@ -1,14 +1,9 @@
 """The DPO paper's MPE tasks (simple spread, line control, circle control) as one natively batched environment.
 
-The tasks come from Agarwal et al., "Learning Transferable Cooperative Behavior in Multi-Agent Teams" (AAMAS 2020), in
-the variant the DPO authors trained on. Every copy's state is an array with a leading env axis (positions and
-velocities ``(num_envs, N, 2)``, landmarks ``(num_envs, L, 2)``, step counter ``(num_envs,)``), so one step of all
-copies is a handful of numpy operations; `parallel_env` is the PettingZoo view of one copy of the same code.
-
-Physics is the original MPE's: velocity is damped, then accelerated by the action and the soft contact forces between
-agents, then integrates the position (mpe2 moves the position first, a step behind). The shared reward is
-``clip(-mean matched distance - collision penalty, -15, 15)`` under an optimal one-to-one agent-target matching,
-recomputed every step. Docs: docs/envs/mpe.md.
+The tasks of Agarwal et al. (AAMAS 2020) as the DPO authors trained on them. The state carries a leading env axis, so
+a step of all copies is a few numpy operations; physics is the original MPE's (damped velocity, then action and soft
+contact forces, then position). The shared reward is ``clip(-mean matched distance - collision penalty, -15, 15)``
+under an optimal agent-target matching. Docs: docs/envs/mpe.md.
 """
 
 from __future__ import annotations
@@ -104,11 +99,8 @@ def match_scipy(cost: np.ndarray) -> np.ndarray:
 
 
 def optimal_matching(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Minimum-total-cost one-to-one matching of agents (rows) to targets (columns) for every copy.
-
-    Returns ``(columns, matched)``, both (E, N): agent i of copy e goes to target ``columns[e, i]`` at cost
-    ``matched[e, i]``. Exact enumeration for up to EXACT_MATCHING_MAX_AGENTS agents, scipy beyond.
-    """
+    """Minimum-cost matching of agents (rows) to targets (columns) of every copy: ``(columns, matched)``, both
+    (E, N), agent i of copy e going to ``columns[e, i]`` at cost ``matched[e, i]``."""
     if cost.ndim != 3 or cost.shape[1] != cost.shape[2]:
         raise ValueError(f"cost must have shape (num_envs, N, N), got {cost.shape}")
     columns = match_exact(cost) if cost.shape[1] <= EXACT_MATCHING_MAX_AGENTS else match_scipy(cost)
@@ -140,11 +132,8 @@ def _check_memory(num_envs: int, num_agents: int, obs_dim: int) -> None:
 
 
 class MPEEnv(BatchedEnv):
-    """`num_envs` copies of one MPE task, stepped as arrays; see the module docstring and docs/envs/mpe.md.
-
-    Public state (write to it to place agents, e.g. in tests; observations follow on the next step or `observe`):
-    ``positions`` and ``velocities`` (E, N, 2), ``landmarks`` (E, L, 2), ``t`` (E,) steps taken this episode.
-    """
+    """`num_envs` copies of one MPE task. Public state (writable, e.g. to place agents in tests): ``positions`` and
+    ``velocities`` (E, N, 2), ``landmarks`` (E, L, 2), ``t`` (E,) steps taken this episode."""
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 

@@ -1,13 +1,8 @@
 """StarCraft-style micromanagement (the DPO paper's SMAC tasks) behind one PettingZoo / `BatchedEnv` contract.
 
-Two backends give the same interface:
-
-- ``"sc2"``: oxwhirl/smac's `StarCraft2Env` driving the real StarCraft II game (one game process per copy, stepped in a
-  loop). Needs SMAC from its git repository, the StarCraft II Linux binary (4.10 in the paper) and the SMAC maps.
-- ``"smax"``: JaxMARL's SMAX, a JAX re-implementation of SMAC-style combat against a heuristic enemy. All copies are
-  vmapped and advanced by one jitted call. Runs on CPU without StarCraft II; its numbers are NOT comparable to SC2's.
-
-``backend="auto"`` takes sc2 when a usable install is found and smax otherwise, and prints which it took.
+Backends: ``"sc2"`` (oxwhirl/smac's `StarCraft2Env` on the real game, one process per copy), ``"smax"`` (JaxMARL's
+SMAX, a JAX re-implementation against a heuristic enemy, all copies in one jitted call; NOT comparable to SC2) and
+``"auto"`` (sc2 where a usable install is found, else smax; it prints which).
 
 The contract (docs/envs/smac.md has it in full): agents ``agent_0 ..`` (the allies), float32 observations, the
 shared team reward, per-agent infos ``action_mask`` (int8), ``alive`` and ``final_alive`` (steps), per-env info
@@ -447,11 +442,7 @@ class SMAXEnv(SMACEnvBase):
             "episode_limit": self.episode_limit,
             "smax_state": {self._jax.tree_util.keystr(path): np.array(leaf) for path, leaf in leaves},
             "keys": np.array(self._keys),
-            "obs": self._obs.copy(),
-            "global_state": self._state.copy(),
-            "action_mask": self._mask.copy(),
-            "alive": self._alive.copy(),
-            "running": self._running.copy(),
+            **{name: getattr(self, attr).copy() for name, attr in _SAVED_ARRAYS.items()},
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -475,14 +466,12 @@ class SMAXEnv(SMACEnvBase):
                     f"this env's is {leaf.dtype}{list(leaf.shape)}"
                 )
             restored.append(self._jnp.asarray(value))
-        keys = np.asarray(state["keys"])
-        if keys.shape != self._keys.shape or keys.dtype != self._keys.dtype:
+        keys, want = np.asarray(state["keys"]), self._keys
+        if keys.shape != want.shape or keys.dtype != want.dtype:
             raise ValueError(
-                f"the saved PRNG keys are {keys.dtype}{list(keys.shape)}, expected {self._keys.dtype}"
-                f"{list(self._keys.shape)}"
+                f"the saved PRNG keys are {keys.dtype}{list(keys.shape)}, expected {want.dtype}{list(want.shape)}"
             )
-        arrays = {"obs": self._obs, "global_state": self._state, "action_mask": self._mask, "alive": self._alive}
-        arrays["running"] = self._running
+        arrays = {name: getattr(self, attr) for name, attr in _SAVED_ARRAYS.items()}
         for name, current in arrays.items():
             if np.shape(state[name]) != current.shape:
                 raise ValueError(f"the saved {name} has shape {np.shape(state[name])}, expected {current.shape}")
@@ -493,6 +482,13 @@ class SMAXEnv(SMACEnvBase):
         self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
 
 
+_SAVED_ARRAYS = {
+    "obs": "_obs",
+    "global_state": "_state",
+    "action_mask": "_mask",
+    "alive": "_alive",
+    "running": "_running",
+}
 _SC2_MANAGED = {
     "map_name": "pass map_name to the factory",
     "seed": "pass seed to the factory or to reset()",
@@ -537,15 +533,12 @@ class SC2Env(SMACEnvBase):
         self.map_name = map_name
         self.check_action_mask = bool(check_action_mask)
         self._make = functools.partial(starcraft2_env, map_name=map_name, continuing_episode=True, **sc2_kwargs)
+        self._episode_limit_override = None if episode_limit is None else check_int("episode_limit", episode_limit, 1)
         seeds = [None] * num_envs if seed is None else _copy_seeds(seed, num_envs)
-        self._envs = [self._make(seed=s) for s in seeds]
+        self._envs = [self._launch(s) for s in seeds]
         self._pending_seeds: list[int | None] = [None] * num_envs
         info = self._envs[0].get_env_info()
-        if episode_limit is not None:
-            episode_limit = check_int("episode_limit", episode_limit, 1)
-            for env in self._envs:
-                env.episode_limit = episode_limit  # StarCraft2Env reads this attribute at every step
-        self.episode_limit = int(info["episode_limit"]) if episode_limit is None else episode_limit
+        self.episode_limit = int(info["episode_limit"]) if episode_limit is None else self._episode_limit_override
         self.n_enemies = int(self._envs[0].n_enemies)
         target = "attack_or_heal" if map_name in SMAC_MAPS_WITH_MEDIVACS else "attack"
         self.action_meanings = ["no_op", "stop", "move_north", "move_south", "move_east", "move_west"] + [
@@ -554,7 +547,12 @@ class SC2Env(SMACEnvBase):
         self._setup(
             num_envs, int(info["n_agents"]), int(info["n_actions"]), int(info["obs_shape"]), int(info["state_shape"])
         )
-        self._episode_limit_override = episode_limit
+
+    def _launch(self, seed: int | None):
+        env = self._make(seed=seed)
+        if self._episode_limit_override is not None:
+            env.episode_limit = self._episode_limit_override  # StarCraft2Env reads this attribute at every step
+        return env
 
     def _observe(self, i: int) -> None:
         env = self._envs[i]
@@ -570,9 +568,7 @@ class SC2Env(SMACEnvBase):
         for i in np.flatnonzero(env_mask):
             if self._pending_seeds[i] is not None:
                 self._envs[i].close()
-                self._envs[i] = self._make(seed=self._pending_seeds[i])
-                if self._episode_limit_override is not None:
-                    self._envs[i].episode_limit = self._episode_limit_override
+                self._envs[i] = self._launch(self._pending_seeds[i])
                 self._pending_seeds[i] = None
             self._envs[i].reset()
             self._observe(i)
@@ -582,9 +578,7 @@ class SC2Env(SMACEnvBase):
     def _step(self, actions: AgentArrays) -> StepResult:
         joint = self._joint_actions(actions)
         reward = np.zeros(self.num_envs, dtype=np.float32)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        won = np.zeros(self.num_envs, dtype=bool)
+        terminated, truncated, won = (np.zeros(self.num_envs, dtype=bool) for _ in range(3))
         for i, env in enumerate(self._envs):
             r, ended, info = env.step([int(a) for a in joint[i]])
             # SMAC returns (0, True, {}) after restarting a crashed game: the episode was cut, not decided

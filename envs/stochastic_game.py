@@ -1,13 +1,9 @@
 """The random cooperative stochastic game of the DPO paper, with its exact analysis.
 
-N agents observe the one-hot state, act at once, and share one team reward R(s, a_1..a_N); the next state is drawn
-from P(. | s, a_1..a_N). Episodes start in state 0 and are truncated after `horizon` steps (default: the number of
-states). Because the tables are known, the global optimum, the return of any product policy and the random-policy
-return are computed exactly here, which is what makes the game a didactic benchmark.
-
-Joint actions are indexed in C order, joint = ((a_1 * A + a_2) * A + ...) * A + a_N, as ``reward[s, a_1, ..., a_N]``.
-The default game (100 states, 6 agents, 5 actions) has a 625 MB float32 transition table: `StochasticGame.generate`
-caches it, and every copy of the environment refers to the same `StochasticGame`.
+N agents observe the one-hot state and share the team reward ``reward[s, a_1, ..., a_N]``; the next state is drawn
+from ``transition[s, a_1, ..., a_N]`` (joint actions in C order). Episodes start in state 0 and are truncated after
+`horizon` steps. The tables are known, so the optimum and any product policy's return are computed exactly. The
+default game's 625 MB transition table is cached by `StochasticGame.generate` and shared by every copy.
 """
 
 from __future__ import annotations
