@@ -42,6 +42,13 @@ def memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def check_state_keys(state: Any, required: Sequence[str], what: str) -> None:
+    """A ValueError unless `state` is a dict holding every key of `required` (the start of every `set_state`)."""
+    if not isinstance(state, dict) or not set(required) <= state.keys():
+        missing = sorted(set(required) - state.keys()) if isinstance(state, dict) else sorted(required)
+        raise ValueError(f"not a {what} state (a dict from get_state()): a {type(state).__name__} lacking {missing}")
+
+
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
 
 
@@ -359,9 +366,7 @@ class VectorEnv:
     @classmethod
     def from_parallel_env(cls, env_fn: Callable[[], ParallelEnv], num_envs: int) -> VectorEnv:
         """Wrap `num_envs` copies made by `env_fn` (any PettingZoo ParallelEnv factory), stepped in this process."""
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        return cls(LoopedParallelEnv([env_fn] * int(num_envs)))
+        return cls(LoopedParallelEnv([env_fn] * check_int("num_envs", num_envs, 1)))
 
     def reset(self, seed: int | None = None) -> tuple[AgentArrays, dict[str, Any]]:
         """Reset every copy; `seed` makes the whole batch reproducible."""

@@ -25,7 +25,7 @@ from cleandpo.envs._mamujoco_partitions import (
     SCENARIOS,
     Scenario,
 )
-from cleandpo.vector import AgentArrays, BatchedEnv, StepResult, check_int, restore_rng, stack_agent_infos
+from cleandpo.vector import BatchedEnv, check_int, check_state_keys, restore_rng, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -322,22 +322,13 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def _check_state(self, state: Any) -> dict[str, Any]:
         """The parts of a saved state, validated (ValueError naming the part otherwise); changes nothing."""
-        required = {"scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state"}
-        if not isinstance(state, dict) or not required <= state.keys():
-            missing = sorted(required - state.keys()) if isinstance(state, dict) else sorted(required)
-            raise ValueError(
-                f"not a MaMuJoCoEnv state (a dict from get_state()): a {type(state).__name__} lacking {missing}"
-            )
-        if [state["scenario"], state["agent_conf"]] != [self.scenario, self.agent_conf]:
-            raise ValueError(
-                f"the state is of {state['scenario']} {state['agent_conf']}; "
-                f"this env is {self.scenario} {self.agent_conf}"
-            )
+        required = ("scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state")
+        check_state_keys(state, required, "MaMuJoCoEnv")
+        if (saved := (state["scenario"], state["agent_conf"])) != (self.scenario, self.agent_conf):
+            raise ValueError(f"the state is of {saved[0]} {saved[1]}; this env is {self.scenario} {self.agent_conf}")
         agents = state["agents"]
         if not isinstance(agents, list | tuple) or not all(agent in self.possible_agents for agent in agents):
-            raise ValueError(
-                f"the state's agents {state['agents']!r} are not agents of this env: {self.possible_agents}"
-            )
+            raise ValueError(f"the state's agents {agents!r} are not agents of this env: {self.possible_agents}")
         steps = state["elapsed_steps"]
         limit = self.max_episode_steps  # a step count past the limit is no state this env can be in
         beyond = limit is not None and isinstance(steps, int | np.integer) and steps > limit
@@ -439,12 +430,12 @@ class BatchedMaMuJoCo(BatchedEnv):
     def _observation_row(self, copy: MaMuJoCoEnv, state: np.ndarray) -> np.ndarray:
         return state if self._full_state else copy._gathered(state)
 
-    def _split(self) -> AgentArrays:
+    def _split(self) -> dict[str, np.ndarray]:
         if self._full_state:  # every agent sees the whole state: separate arrays, as the looped runner gives
             return {agent: self._obs.copy() for agent in self.possible_agents}
         return {agent: self._obs[:, lo:hi] for agent, lo, hi in self._obs_slices}
 
-    def _reset(self, env_mask: np.ndarray, seed: int | None) -> tuple[AgentArrays, dict[str, Any]]:
+    def _reset(self, env_mask: np.ndarray, seed: int | None):
         if seed is not None:
             self._seed_rng = np.random.default_rng(seed)
         infos_per_env: list[dict] = [{} for _ in self.copies]
@@ -458,7 +449,7 @@ class BatchedMaMuJoCo(BatchedEnv):
         self._obs = obs
         return self._split(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
 
-    def _step(self, actions: AgentArrays) -> StepResult:
+    def _step(self, actions: dict[str, np.ndarray]):
         action = np.concatenate([actions[agent] for agent in self.possible_agents], axis=1, dtype=np.float64)
         if self._to_actuator is not None:
             action = action[:, self._to_actuator]
@@ -512,8 +503,7 @@ class BatchedMaMuJoCo(BatchedEnv):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; every copy's state is checked before any copy changes."""
-        if not isinstance(state, dict) or not {"copies", "obs", "seed_rng"} <= state.keys():
-            raise ValueError(f"not a BatchedMaMuJoCo state (a dict with 'copies', 'obs', 'seed_rng'): {state!r:.80}")
+        check_state_keys(state, ("copies", "obs", "seed_rng"), "BatchedMaMuJoCo")
         if not isinstance(state["copies"], list | tuple) or len(state["copies"]) != self.num_envs:
             held = len(state["copies"]) if isinstance(state["copies"], list | tuple) else "no list of"
             raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")

@@ -16,7 +16,7 @@ import gymnasium
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, memory_bytes, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_state_keys, memory_bytes, restore_rng
 
 TASKS = ("simple_spread", "line_control", "circle_control")
 
@@ -252,8 +252,7 @@ class MPEEnv(BatchedEnv):
             reward = reward - self.collision_penalty * collisions / self.num_agents
         reward = np.clip(reward, -REWARD_CLIP, REWARD_CLIP).astype(np.float32)
 
-        truncated = self.t >= self.episode_length
-        never = np.zeros(self.num_envs, dtype=bool)
+        never, truncated = np.zeros(self.num_envs, dtype=bool), self.t >= self.episode_length
         infos = {
             "matched_distance": matched,
             "success": np.all(matched < self.success_threshold, axis=1),
@@ -261,9 +260,8 @@ class MPEEnv(BatchedEnv):
         }
         if self.render_mode == "human":
             self.render()
-        agents = self.possible_agents
-        obs = self.observe()
-        return obs, {a: reward for a in agents}, {a: never for a in agents}, {a: truncated for a in agents}, infos
+        rewards, terms, truncs = (dict.fromkeys(self.possible_agents, x) for x in (reward, never, truncated))
+        return self.observe(), rewards, terms, truncs, infos
 
     def targets(self) -> np.ndarray:
         """The points the agents should cover, (E, N, 2): landmarks, points on the line, or points on the circle."""
@@ -318,11 +316,9 @@ class MPEEnv(BatchedEnv):
 
     def set_state(self, state: dict) -> None:
         """Restore what `get_state` returned; checked whole before anything changes."""
-        required = ("positions", "velocities", "landmarks", "t", "rngs")
-        if not isinstance(state, dict) or not set(required) <= state.keys():
-            raise ValueError(f"not an MPE state (a dict with {list(required)}): {type(state).__name__}")
+        check_state_keys(state, ("positions", "velocities", "landmarks", "t", "rngs"), "MPE")
         arrays = {}
-        for name in required[:3]:
+        for name in ("positions", "velocities", "landmarks"):
             value = np.asarray(state[name])
             expected = getattr(self, name).shape
             if value.shape != expected or value.dtype.kind != "f" or not np.isfinite(value).all():

@@ -281,7 +281,6 @@ class _SMAXCore:
         self.n_actions = env.action_spaces[self.names[0]].n
         self.obs_dim = env.obs_size
         self.state_dim = env.state_size
-        self.num_movement_actions = env.num_movement_actions
         n = self.n_allies
 
         def pack(obs, state):
@@ -402,7 +401,6 @@ class SMAXEnv(SMACEnvBase):
         self._setup(num_envs, core.n_allies, core.n_actions, core.obs_dim, core.state_dim)
         self._jnp = jnp
         self._jax = jax
-        self._copy_index = jnp.arange(num_envs)
         self._keys = self._seed_keys(np.random.SeedSequence().entropy if seed is None else seed)
         self._states = core.empty_states(self._keys)
         self._limit = jnp.int32(self.episode_limit)
@@ -410,7 +408,7 @@ class SMAXEnv(SMACEnvBase):
     def _seed_keys(self, seed: int):
         # SeedSequence takes any non-negative integer; jax.random.PRNGKey would silently truncate seeds >= 2**32
         base = np.random.SeedSequence(check_int("seed", seed, 0)).generate_state(2).astype(np.uint32)
-        return self._core.copy_keys(self._jnp.asarray(base), self._copy_index)
+        return self._core.copy_keys(self._jnp.asarray(base), self._jnp.arange(self.num_envs))
 
     def _reset(self, env_mask: np.ndarray, seed: int | None):
         if seed is not None:
@@ -639,19 +637,15 @@ def choose_backend(backend: str, map_name: str) -> str:
 
 
 def check_map(map_name: str, backend: str = "auto") -> str:
-    """Refuse, before any environment is built, a map that `backend` cannot run here; returns the backend that will.
-
-    ``"auto"`` is resolved as `choose_backend` does. Raises a ValueError naming the map and the valid maps (SMAX: its
-    registry, no MMM maps; sc2: SMAC's registry where readable) or, for sc2, what is missing from the install.
-    Training scripts call it from their argument checks so that a typo fails in a second, not after a JIT compile.
-    """
+    """The backend that will run `map_name` here (``"auto"`` resolved), or a ValueError naming the map and the valid
+    maps or what the sc2 install lacks, before any environment is built (scripts call it from their argument checks)."""
     if not isinstance(map_name, str):
         raise ValueError(f"map_name must be a string, got {map_name!r}")
     chosen = choose_backend(backend, map_name)
     if chosen == "smax":
         _check_smax_map(map_name)
-        return chosen
-    _check_sc2_map(map_name, ValueError)
+    else:
+        _check_sc2_map(map_name, ValueError)
     return chosen
 
 
@@ -664,24 +658,12 @@ def batched_env(
     check_action_mask: bool = True,
     **backend_kwargs: Any,
 ) -> SMAXEnv | SC2Env:
-    """`num_envs` copies of a SMAC-style map on the chosen backend (see the module docstring for the contract).
-
-    `episode_limit` defaults to the backend's (SMAX 100 steps; SMAC per map). `backend_kwargs` go to the backend:
-    HeuristicEnemySMAX / SMAX options (e.g. ``enemy_shoots``, ``attack_mode``, ``won_battle_bonus``) or
-    StarCraft2Env options (e.g. ``difficulty``, ``reward_sparse``).
-    """
+    """`num_envs` copies of a SMAC-style map on the chosen backend; `episode_limit` defaults to the backend's (SMAX
+    100, SMAC per map); `backend_kwargs` go to HeuristicEnemySMAX (e.g. ``enemy_shoots``) or StarCraft2Env."""
     if not isinstance(map_name, str):
         raise ValueError(f"map_name must be a string, got {map_name!r}")
-    chosen = choose_backend(backend, map_name)
-    cls = SMAXEnv if chosen == "smax" else SC2Env
-    return cls(
-        map_name,
-        num_envs=num_envs,
-        seed=seed,
-        episode_limit=episode_limit,
-        check_action_mask=check_action_mask,
-        **backend_kwargs,
-    )
+    cls = SMAXEnv if choose_backend(backend, map_name) == "smax" else SC2Env
+    return cls(map_name, num_envs, seed, episode_limit, check_action_mask, **backend_kwargs)
 
 
 def parallel_env(map_name: str = "3s5z", backend: str = "auto", **kwargs: Any) -> SMACParallelEnv:

@@ -17,7 +17,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, memory_bytes, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_state_keys, memory_bytes, restore_rng
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,11 +40,8 @@ class StochasticGame:
             raise ValueError(f"the game needs at least one state and one action; reward has shape {reward.shape}")
         if any(n != num_actions for n in reward.shape[1:]):
             raise ValueError(f"every agent must have the same number of actions; reward has shape {reward.shape}")
-        if transition.shape != reward.shape + (num_states,):
-            raise ValueError(
-                f"transition must have shape reward.shape + (S,) = {reward.shape + (num_states,)}, "
-                f"got {transition.shape}"
-            )
+        if (expected := reward.shape + (num_states,)) != transition.shape:
+            raise ValueError(f"transition must have shape reward.shape + (S,) = {expected}, got {transition.shape}")
         for name, table in (("reward", reward), ("transition", transition)):
             if not np.issubdtype(table.dtype, np.floating):
                 raise ValueError(f"{name} must be floating point, got dtype {table.dtype}")
@@ -52,9 +49,7 @@ class StochasticGame:
                 raise ValueError(f"{name} contains NaN or inf")
         if (transition < 0).any():
             raise ValueError(f"transition has negative probabilities (min {transition.min()})")
-        row_sums = transition.sum(axis=-1)
-        worst = np.abs(row_sums - 1.0).max()
-        if worst > 1e-4:
+        if (worst := np.abs(transition.sum(axis=-1) - 1.0).max()) > 1e-4:
             raise ValueError(f"every transition row P(.|s, a) must sum to 1; the worst row sums to 1 {worst:+.2e}")
         check_int("horizon (episode length)", self.horizon, 1)
 
@@ -250,15 +245,9 @@ class StochasticGameEnv(BatchedEnv):
         draws = self.rng.random(self.num_envs)[:, None] * cdf[:, -1:]
         self.states = np.minimum((cdf <= draws).sum(axis=1), self.game.num_states - 1)
         self.t += 1
-        agents, never = self.possible_agents, np.zeros(self.num_envs, dtype=bool)
-        truncated = self.t >= self.game.horizon
-        return (
-            self._observe(),
-            dict.fromkeys(agents, team_reward),
-            dict.fromkeys(agents, never),
-            dict.fromkeys(agents, truncated),
-            {},
-        )
+        never, truncated = np.zeros(self.num_envs, dtype=bool), self.t >= self.game.horizon
+        rewards, terms, truncs = (dict.fromkeys(self.possible_agents, x) for x in (team_reward, never, truncated))
+        return self._observe(), rewards, terms, truncs, {}
 
     def get_state(self) -> dict:
         """Current states, steps and random generator of every copy (not the shared tables)."""
@@ -266,16 +255,13 @@ class StochasticGameEnv(BatchedEnv):
 
     def set_state(self, state: dict) -> None:
         """Restore what `get_state` returned; checked whole before anything changes."""
-        if not isinstance(state, dict) or not {"states", "t", "rng"} <= state.keys():
-            raise ValueError(f"not a stochastic-game state (a dict with 'states', 't', 'rng'): {type(state).__name__}")
+        check_state_keys(state, ("states", "t", "rng"), "stochastic-game")
         checked = {}
         for name, high in (("states", self.game.num_states - 1), ("t", self.game.horizon)):
             value = np.asarray(state[name])
             if value.shape != (self.num_envs,) or value.dtype.kind not in "iu":
-                raise ValueError(
-                    f"saved {name!r} must be integers of shape ({self.num_envs},) (one per copy), "
-                    f"got {value.dtype} of shape {value.shape}"
-                )
+                got = f"got {value.dtype} of shape {value.shape}"
+                raise ValueError(f"saved {name!r} must be integers of shape ({self.num_envs},) (one per copy), {got}")
             if value.size and (value.min() < 0 or value.max() > high):
                 raise ValueError(f"saved {name!r} must lie in [0, {high}], got {value.tolist()}")
             checked[name] = value.astype(np.int64)
