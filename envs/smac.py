@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult, check_int
+from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult, check_int, check_state_keys
 
 BACKENDS = ("auto", "smax", "sc2")
 SMAX_INSTALL = 'pip install "jax>=0.4.25" flax chex jaxtyping && pip install --no-deps jaxmarl==0.2.0'
@@ -445,7 +445,9 @@ class SMAXEnv(SMACEnvBase):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; a state of another map, batch size or episode limit is refused."""
-        for name in ("backend", "map_name", "num_envs", "episode_limit"):
+        settings = ("backend", "map_name", "num_envs", "episode_limit")
+        check_state_keys(state, (*settings, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
+        for name in settings:
             if state.get(name) != getattr(self, name):
                 raise ValueError(
                     f"the saved SMAX state has {name}={state.get(name)!r}, this env {name}={getattr(self, name)!r}"
@@ -455,29 +457,28 @@ class SMAXEnv(SMACEnvBase):
         names = [self._jax.tree_util.keystr(path) for path, _ in leaves]
         if sorted(saved) != sorted(names):
             raise ValueError(f"the saved SMAX state has fields {sorted(saved)}; this SMAX version has {sorted(names)}")
-        restored = []
-        for name, (_, leaf) in zip(names, leaves, strict=True):
-            value = np.asarray(saved[name])
-            if value.shape != leaf.shape or value.dtype != leaf.dtype:
-                raise ValueError(
-                    f"the saved SMAX state field {name} is {value.dtype}{list(value.shape)}, "
-                    f"this env's is {leaf.dtype}{list(leaf.shape)}"
-                )
-            restored.append(self._jnp.asarray(value))
-        keys, want = np.asarray(state["keys"]), self._keys
-        if keys.shape != want.shape or keys.dtype != want.dtype:
-            raise ValueError(
-                f"the saved PRNG keys are {keys.dtype}{list(keys.shape)}, expected {want.dtype}{list(want.shape)}"
-            )
+        layout = [
+            _same_layout(saved[name], leaf, f"SMAX state field {name}")
+            for name, (_, leaf) in zip(names, leaves, strict=True)
+        ]
+        keys = _same_layout(state["keys"], self._keys, "PRNG key array")
         arrays = {name: getattr(self, attr) for name, attr in _SAVED_ARRAYS.items()}
         for name, current in arrays.items():
             if np.shape(state[name]) != current.shape:
                 raise ValueError(f"the saved {name} has shape {np.shape(state[name])}, expected {current.shape}")
-        self._states = self._jax.tree_util.tree_unflatten(treedef, restored)
+        self._states = self._jax.tree_util.tree_unflatten(treedef, [self._jnp.asarray(value) for value in layout])
         self._keys = self._jnp.asarray(keys)
         for name, current in arrays.items():
             current[...] = state[name]
         self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
+
+
+def _same_layout(value: Any, like: Any, what: str) -> np.ndarray:
+    value = np.asarray(value)
+    if value.shape != like.shape or value.dtype != like.dtype:
+        mine = f"{like.dtype}{list(like.shape)}"
+        raise ValueError(f"the saved {what} is {value.dtype}{list(value.shape)}, this env's is {mine}")
+    return value
 
 
 _SAVED_ARRAYS = {
