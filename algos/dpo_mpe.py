@@ -378,13 +378,9 @@ if __name__ == "__main__":
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
         writer.add_scalar("perf/update_seconds", update_seconds, global_step)
-        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
-            print(
-                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
-                f"episodic_return={mean_return:.2f} success_rate={success_rate:.2f} "
-                f"kl={mb_kl.mean().item():.4f}",
-                flush=True,
-            )
+        run.print_progress(
+            iteration, global_step, sps, episodic_return=mean_return, success_rate=success_rate, kl=mb_kl.mean()
+        )
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
             run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done)

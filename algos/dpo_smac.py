@@ -8,8 +8,9 @@ import torch.nn as nn
 from torch import Tensor
 
 from cleandpo.envs import smac
+from cleandpo.evaluate import episode_per_copy
 from cleandpo.run import RESUME_MAY_CHANGE as MAY_CHANGE
-from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require, step_agents
 from cleandpo.vector import VectorEnv
 
 
@@ -174,26 +175,6 @@ class Agents(nn.Module):
         return torch.log_softmax(logits, dim=-1)
 
 
-def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], update: Tensor) -> None:
-    """`optimizer.step()` for the agents where `update` (N,) is True; the others keep parameters and Adam moments.
-
-    A zero gradient is not enough: Adam's momentum would still move an agent that had no alive sample.
-    """
-    if update.all():
-        optimizer.step()
-        return
-    frozen = ~update
-    kept = [
-        (p, p.data[frozen].clone(), {k: v[frozen].clone() for k, v in optimizer.state[p].items() if k != "step"})
-        for p in params
-    ]
-    optimizer.step()
-    for p, data, moments in kept:
-        p.data[frozen] = data
-        for key, value in moments.items():
-            optimizer.state[p][key][frozen] = value
-
-
 def masked_mean(x: Tensor, weight: Tensor) -> Tensor:
     """Per-agent mean over the samples where `weight` (batch, N) is 1, i.e. the agent was alive; 0 where none is."""
     return (x * weight).sum(0) / weight.sum(0).clamp(min=1.0)
@@ -226,14 +207,6 @@ def adapt_betas(beta1: Tensor, beta2: Tensor, kl: Tensor, active: Tensor, args: 
     return (beta1 * factor).clamp(BETA_MIN, BETA_MAX) * args.sqrt_penalty, (beta2 * factor).clamp(BETA_MIN, BETA_MAX)
 
 
-def env_state(envs: VectorEnv) -> dict | None:
-    """The env's state for a checkpoint; None on sc2, which cannot save a game (a resumed run starts new episodes)."""
-    try:
-        return envs.get_state()
-    except NotImplementedError:
-        return None
-
-
 if __name__ == "__main__":
     may_change = (*MAY_CHANGE, "eval_interval")  # the greedy evaluations draw nothing the training draws
     run = Run(Args, check_args, __file__, may_change_on_resume=may_change)
@@ -255,6 +228,7 @@ if __name__ == "__main__":
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
     optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    stateful = dict(agents=agents, optimizer=optimizer, envs=envs, eval_envs=eval_envs)  # what a checkpoint keeps
     beta1 = torch.full((num_agents,), args.beta1_init if args.sqrt_penalty else 0.0, device=device)
     beta2 = torch.full((num_agents,), args.beta2_init, device=device)
 
@@ -271,26 +245,11 @@ if __name__ == "__main__":
     def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=dtype, device=device)
 
-    def evaluate() -> tuple[float, float]:
-        """Greedy joint policy (each agent's most probable legal action): mean team return and win rate.
-
-        Every copy of `eval_envs` plays one episode from a reset; copies that finish early idle in their next one.
-        The env's random stream continues from one evaluation to the next, so each sees new battles.
-        """
-        eval_obs, eval_infos = eval_envs.reset()
-        finished = np.zeros(eval_envs.num_envs, dtype=bool)
-        episode_return = np.zeros(eval_envs.num_envs)
-        won = np.zeros(eval_envs.num_envs, dtype=bool)
-        while not finished.all():
-            with torch.no_grad():
-                greedy = agents.get_logprobs(to_tensor(eval_obs), to_tensor(eval_infos["action_mask"], torch.bool))
-            greedy_np = greedy.argmax(-1).cpu().numpy()
-            eval_obs, _, _, _, eval_infos = eval_envs.step({a: greedy_np[:, i] for i, a in enumerate(agent_ids)})
-            first = eval_infos["done"] & ~finished
-            episode_return[first] = eval_infos["episode_return"][first]
-            won[first] = eval_infos["battle_won"][first]
-            finished |= eval_infos["done"]
-        return float(episode_return.mean()), float(won.mean())
+    def greedy(obs: dict[str, np.ndarray], infos: dict) -> dict[str, np.ndarray]:
+        """Each agent's most probable legal action: the greedy joint policy of the evaluations."""
+        with torch.no_grad():
+            logprobs = agents.get_logprobs(to_tensor(obs), to_tensor(infos["action_mask"], torch.bool))
+        return {a: logprobs[:, i].argmax(-1).cpu().numpy() for i, a in enumerate(agent_ids)}
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
@@ -301,13 +260,9 @@ if __name__ == "__main__":
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     eval_envs.reset(seed=args.seed + 1_000_003)  # its own stream, apart from the training copies'
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(agents=agents, optimizer=optimizer)  # the state dicts of the networks and optimizer
+        saved = run.restore(**stateful)  # the state dicts of the networks and optimizer, the envs' states
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
-        if saved["envs"]["train"] is None:  # sc2: StarCraft II cannot save a game, so the episodes just reset go on
-            print("note: this backend saves no env state; the resumed run starts new episodes")
-        else:
-            envs.set_state(saved["envs"]["train"])
-            eval_envs.set_state(saved["envs"]["eval"])
+        if saved["envs"] is not None:  # None on sc2: StarCraft II cannot save a game (its episodes restart)
             next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
             next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
@@ -455,7 +410,9 @@ if __name__ == "__main__":
 
         eval_start = time.time()
         if iteration % args.eval_interval == 0 or iteration == args.num_iterations:
-            eval_return, eval_win_rate = evaluate()
+            # one episode per copy of eval_envs from a reset; their random stream goes on, so each sees new battles
+            battles = episode_per_copy(eval_envs, greedy, keys=("episode_return", "battle_won"))
+            eval_return, eval_win_rate = battles["episode_return"].mean(), battles["battle_won"].mean()
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             writer.add_scalar("eval/win_rate", eval_win_rate, global_step)
             writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
@@ -472,18 +429,12 @@ if __name__ == "__main__":
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
         writer.add_scalar("perf/env_seconds", env_seconds, global_step)
         writer.add_scalar("perf/update_seconds", update_seconds, global_step)
-        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
-            print(
-                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
-                f"episodic_return={mean_return:.3f} win_rate={win_rate:.2f} eval_win_rate={eval_win_rate:.2f} "
-                f"kl={mb_kl.mean().item():.4f}",
-                flush=True,
-            )
+        figures = dict(episodic_return=mean_return, win_rate=win_rate, eval_win_rate=eval_win_rate, kl=mb_kl.mean())
+        run.print_progress(iteration, global_step, sps, **figures)
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            env_states = {"train": env_state(envs), "eval": env_state(eval_envs)}
             nexts = dict(next_obs=next_obs, next_mask=next_mask, next_alive=next_alive, next_done=next_done)
-            run.save(agents=agents, optimizer=optimizer, beta1=beta1, beta2=beta2, envs=env_states, **nexts)
+            run.save(**stateful, beta1=beta1, beta2=beta2, **nexts)
 
     print(
         f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "

@@ -5,12 +5,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn as nn
-from gymnasium.wrappers.utils import RunningMeanStd
 from torch import Tensor
 
 from cleandpo.envs import mamujoco
-from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require, require_choice
 from cleandpo.vector import VectorEnv
+from cleandpo.wrappers import NormalizeVectorEnv
 
 PAPER_PARTITIONS = {"HalfCheetah": "3x2", "Hopper": "3x1", "Walker2d": "3x2", "Ant": "4x2", "Humanoid": "17x1"}
 OBS_CLIP = 10.0  # normalised observations beyond 10 standard deviations are outliers; clipping keeps inputs bounded
@@ -89,22 +89,19 @@ def check_args(args: Args) -> None:
     require(args, ">= 1", "hidden_size", "episode_length", "video_interval", "video_size")
     require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef", "agent_obsk")
-    partitions, modes = mamujoco.partitions(), mamujoco.OBSERVATION_MODES
-    if args.env_id not in partitions:
-        raise ValueError(f"--env-id {args.env_id!r} is not a robot of this script; valid: {', '.join(partitions)}")
-    if args.agent_conf not in (None, *partitions[args.env_id]):
-        confs = ", ".join(partitions[args.env_id])
-        raise ValueError(f"--agent-conf {args.agent_conf!r} is not a partition of {args.env_id}; valid: {confs}")
-    if args.observation_mode not in modes:
-        raise ValueError(f"--observation-mode {args.observation_mode!r} is not valid; valid: {', '.join(modes)}")
+    require_choice(args, "env_id", mamujoco.partitions(), "is not a robot of this script")
+    require_choice(args, "agent_conf", mamujoco.partitions()[args.env_id], f"is not a partition of {args.env_id}")
+    require_choice(args, "observation_mode", mamujoco.OBSERVATION_MODES)
 
 
-def make_env(args: Args) -> VectorEnv:
+def make_env(args: Args) -> NormalizeVectorEnv:
     # all copies in one array-in, array-out loop, in this process; only copy 0 gets a renderer
     task = {"observation_mode": args.observation_mode, "max_episode_steps": args.episode_length}
     if args.capture_video:
         task.update(render_mode="rgb_array", width=args.video_size, height=args.video_size)
-    return VectorEnv(mamujoco.batched_env(args.num_envs, args.env_id, args.agent_conf, args.agent_obsk, **task))
+    envs = VectorEnv(mamujoco.batched_env(args.num_envs, args.env_id, args.agent_conf, args.agent_obsk, **task))
+    # Gymnasium's NormalizeObservation (per agent, clipped) and NormalizeReward, as in CleanRL's continuous PPO
+    return NormalizeVectorEnv(envs, obs_clip=OBS_CLIP, gamma=args.gamma if args.norm_reward else None)
 
 
 class AgentLinear(nn.Module):
@@ -194,11 +191,6 @@ def padded_obs(per_agent: dict[str, np.ndarray], agent_ids: list[str], obs_size:
     return padded
 
 
-def normalize(raw: np.ndarray, mean: np.ndarray, var: np.ndarray) -> np.ndarray:
-    """(raw - mean) / std, clipped to +-OBS_CLIP, as float32; entries that never vary (e.g. padding) map to 0."""
-    return np.clip((raw - mean) / np.sqrt(var + 1e-8), -OBS_CLIP, OBS_CLIP).astype(np.float32)
-
-
 def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tensor:
     """Per-agent PPO-clip loss, minimised: -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)]. Inputs (batch, N)."""
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
@@ -227,16 +219,12 @@ if __name__ == "__main__":
     critic_params = list(agents.critic.parameters())
     optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
     stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
-    obs_rms = RunningMeanStd(shape=(num_agents, obs_size))  # per agent; observations are normalised once, here
-    return_rms = RunningMeanStd(shape=())  # of the discounted return, whose std scales the rewards
-    discounted_return = np.zeros(args.num_envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...); agents' smaller obs and actions are zero-padded
     obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
     actions = torch.zeros((args.num_steps, args.num_envs, num_agents, action_size), device=device)
     logprobs = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     means = torch.zeros((args.num_steps, args.num_envs, num_agents, action_size), device=device)
-    logstds = torch.zeros((args.num_steps, args.num_envs, num_agents, action_size), device=device)
     rewards = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
     values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
@@ -244,12 +232,8 @@ if __name__ == "__main__":
     def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
 
-    def observe(per_agent: dict[str, np.ndarray], update: bool = True) -> Tensor:
-        """Observations the agents act on first update the running statistics, then are normalised by them."""
-        raw = padded_obs(per_agent, agent_ids, obs_size)
-        if update:
-            obs_rms.update(raw.astype(np.float64))
-        return torch.as_tensor(normalize(raw, obs_rms.mean, obs_rms.var), device=device)
+    def observe(per_agent: dict[str, np.ndarray]) -> Tensor:
+        return torch.as_tensor(padded_obs(per_agent, agent_ids, obs_size), device=device)
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
@@ -257,10 +241,7 @@ if __name__ == "__main__":
     next_obs = observe(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(**stateful)  # the state dicts of the networks, optimizer and envs
-        vars(obs_rms).update(saved["obs_rms"])  # Gymnasium's RunningMeanStd: mean, var and count
-        vars(return_rms).update(saved["return_rms"])
-        discounted_return = saved["discounted_return"]
+        saved = run.restore(**stateful)  # the state dicts of the networks and optimizer, the envs' state and statistics
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
@@ -288,7 +269,7 @@ if __name__ == "__main__":
                 values[step] = agents.get_value(next_obs)
                 actions[step] = action
                 logprobs[step] = gaussian_logprob(action, mean, logstd, agents.action_mask)
-                means[step], logstds[step] = mean, logstd
+                means[step] = mean  # the log-std is state-independent: the rollout's is `agents.actor_logstd`
 
             # TRY NOT TO MODIFY: execute the game and log data.
             action_np = action.cpu().numpy()
@@ -300,14 +281,9 @@ if __name__ == "__main__":
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
             done = infos["done"]
-            if args.norm_reward:  # the team reward is every agent's reward, so one scale serves all agents
-                discounted_return = discounted_return * args.gamma + reward[agent_ids[0]].astype(np.float64)
-                return_rms.update(discounted_return)
-                rewards[step] /= float(np.sqrt(return_rms.var + 1e-8))
-                discounted_return[done] = 0.0
             if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
                 with torch.no_grad():
-                    final_values = agents.get_value(observe(infos["final_obs"], update=False))
+                    final_values = agents.get_value(observe(infos["final_obs"]))
                 rewards[step] += args.gamma * final_values * truncated * (1 - terminated)
             next_obs, next_done = observe(next_obs_np), torch.maximum(terminated, truncated)
             episode_returns += infos["episode_return"][done].tolist()
@@ -340,7 +316,7 @@ if __name__ == "__main__":
         b_logprobs = logprobs.reshape(-1, num_agents)
         b_actions = actions.reshape(-1, num_agents, action_size)
         b_means = means.reshape(-1, num_agents, action_size)
-        b_logstds = logstds.reshape(-1, num_agents, action_size)
+        b_old_logstd = agents.actor_logstd.detach().clone()  # (N, A): the policy's before this update
         b_advantages = advantages.reshape(-1, num_agents)
         b_returns = returns.reshape(-1, num_agents)
 
@@ -369,7 +345,7 @@ if __name__ == "__main__":
                     mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
 
                 # Policy loss, per agent
-                kl = gaussian_kl(b_means[mb_inds], b_logstds[mb_inds], new_mean, new_logstd, agents.action_mask)
+                kl = gaussian_kl(b_means[mb_inds], b_old_logstd, new_mean, new_logstd, agents.action_mask)
                 pg_loss, mb_kl = ppo_policy_loss(ratio, mb_advantages, args.clip_coef), kl.detach().mean(0)
 
                 # Value loss, per agent
@@ -403,17 +379,10 @@ if __name__ == "__main__":
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
         writer.add_scalar("perf/update_seconds", time.time() - update_start, global_step)
-        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
-            print(
-                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} "
-                f"episodic_return={mean_return:.2f} episodic_length={mean_length:.0f} "
-                f"kl={mb_kl.mean().item():.5f}",
-                flush=True,
-            )
+        run.print_progress(iteration, global_step, sps, episodic_return=mean_return, kl=mb_kl.mean())
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            rms = dict(obs_rms=vars(obs_rms), return_rms=vars(return_rms), discounted_return=discounted_return)
-            run.save(**stateful, **rms, next_obs=next_obs, next_done=next_done)
+            run.save(**stateful, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, episodic length {mean_length:.0f} (last episodes logged)")
     envs.close()

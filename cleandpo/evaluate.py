@@ -87,25 +87,52 @@ def categorical_policy(module: ModuleType, checkpoint: dict, envs, device) -> Ca
 
 def gaussian_policy(module: ModuleType, checkpoint: dict, envs, device) -> Callable:
     """The saved agents of a script with diagonal-Gaussian policies (the MaMuJoCo scripts: `Agents(obs_sizes,
-    action_sizes, hidden)` with `get_mean_logstd`, observations zero-padded by its `padded_obs` and normalised by its
-    `normalize` with the checkpoint's `obs_rms`) as `act(obs, infos, greedy) -> actions` (greedy: the mean action)."""
+    action_sizes, hidden)` with `get_mean_logstd`, observations zero-padded by its `padded_obs`) as
+    `act(obs, infos, greedy) -> actions` (greedy: the mean action). Envs that normalise observations
+    (`cleandpo.wrappers.NormalizeVectorEnv`) play with the checkpoint's statistics, frozen."""
     import torch
 
     obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in envs.agents]
     action_sizes = [envs.single_action_spaces[a].shape[0] for a in envs.agents]
     agents = module.Agents(obs_sizes, action_sizes, checkpoint["args"]["hidden_size"]).to(device)
     agents.load_state_dict(checkpoint["agents"])
-    statistics = checkpoint["obs_rms"]
+    if hasattr(envs, "freeze"):
+        state = checkpoint["envs"]
+        if "obs_rms" in checkpoint:  # saved before NormalizeVectorEnv: the statistics stacked per agent, zero-padded
+            stacked = checkpoint["obs_rms"]
+            per_agent = [
+                {"mean": stacked["mean"][i, :n], "var": stacked["var"][i, :n]} for i, n in enumerate(obs_sizes)
+            ]
+            state = {
+                "obs_rms": {a: {**s, "count": stacked["count"]} for a, s in zip(envs.agents, per_agent, strict=True)},
+                **{key: checkpoint[key] for key in ("return_rms", "discounted_return")},
+            }
+        envs.freeze(state)
 
     def act(obs: dict[str, np.ndarray], infos: dict, greedy: bool) -> dict[str, np.ndarray]:
-        raw = module.padded_obs(obs, envs.agents, max(obs_sizes))
-        x = torch.as_tensor(module.normalize(raw, statistics["mean"], statistics["var"]), device=device)
+        x = torch.as_tensor(module.padded_obs(obs, envs.agents, max(obs_sizes)), device=device)
         with torch.no_grad():
             mean, logstd = agents.get_mean_logstd(x)
             action = (mean if greedy else mean + logstd.exp() * torch.randn_like(mean)).cpu().numpy()
         return {a: action[:, i, : action_sizes[i]] for i, a in enumerate(envs.agents)}
 
     return act
+
+
+def episode_per_copy(envs, act: Callable, keys: tuple[str, ...] = ("episode_return",)) -> dict[str, np.ndarray]:
+    """Play one episode in every copy of `envs` from a reset, with actions `act(obs, infos)`; return each copy's
+    `infos[key]` at the end of its episode. Copies that finish early idle in their next episode, so every episode
+    counts once whatever its length (taking the first N episodes to end would favour the short ones)."""
+    obs, infos = envs.reset()
+    finished = np.zeros(envs.num_envs, dtype=bool)
+    figures = {key: np.zeros(envs.num_envs) for key in keys}
+    while not finished.all():
+        obs, _, _, _, infos = envs.step(act(obs, infos))
+        first = infos["done"] & ~finished
+        for key in keys:
+            figures[key][first] = infos[key][first]
+        finished |= infos["done"]
+    return figures
 
 
 def confidence_interval(values: np.ndarray, confidence_z: float = 1.96) -> tuple[float, float]:

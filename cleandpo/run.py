@@ -156,6 +156,13 @@ def require(args: Any, condition: str, *names: str) -> None:
             raise ValueError(f"{option(name)} must be {condition}, got {value}")
 
 
+def require_choice(args: Any, name: str, choices: Iterable[Any], problem: str = "is not valid") -> None:
+    """Raise `ValueError("--name 'VALUE' PROBLEM; valid: a, b")` unless the field is one of `choices` (or None)."""
+    value, choices = getattr(args, name), list(choices)
+    if value is not None and value not in choices:
+        raise ValueError(f"{option(name)} {value!r} {problem}; valid: {', '.join(str(c) for c in choices)}")
+
+
 def check_experiment_args(args: ExperimentArgs) -> None:
     """The checks of the experiment block, so that no script repeats them."""
     if not 0 <= args.seed <= SEED_MAX:
@@ -314,13 +321,14 @@ def non_finite_entry(value: Any, where: str = "") -> str | None:
     return None
 
 
+STATISTICS = ("obs_rms", "return_rms", "discounted_return")  # NormalizeVectorEnv's part of an env state
 BOOKKEEPING = ("format", "script", "args", "run_name", "wandb_id", "iteration", "global_step", "file_sha256", "rng")
 
 
 def load_checkpoint(path: str, script: str, finite: Iterable[str] | None = None) -> dict:
     """A checkpoint written by `script` (a file name such as "dpo_mpe.py") whose `finite` entries hold no NaN or inf.
 
-    `finite` None: every entry the script saved except the environments' state.
+    `finite` None: every entry the script saved except the environments' state (but for its running statistics).
     """
     try:
         checkpoint = torch.load(path, weights_only=False, map_location="cpu")  # holds RNG states: trusted files only
@@ -342,8 +350,13 @@ def load_checkpoint(path: str, script: str, finite: Iterable[str] | None = None)
         )
     if finite is None:
         finite = [key for key in checkpoint if key not in BOOKKEEPING and key != "envs"]
-    for key in finite:  # a diverged run's weights or betas would only train on garbage
-        where = non_finite_entry(checkpoint.get(key), key)
+        # an env's own state is the env's to check, but the running statistics of cleandpo.wrappers must be finite
+        finite += [f"envs.{key}" for key in STATISTICS if isinstance(checkpoint.get("envs"), dict)]
+    for key in finite:  # a diverged run's weights, betas or normaliser would only train on garbage
+        value = checkpoint.get(key)
+        if key.startswith("envs."):
+            value = checkpoint["envs"].get(key[len("envs.") :])
+        where = non_finite_entry(value, key)
         if where:
             raise ValueError(f"--resume {path!r} holds non-finite values in {where}: the saved run had diverged")
     return checkpoint
@@ -437,16 +450,17 @@ def check_finite(
 ) -> None:
     """Stop at the first NaN or inf instead of training on garbage, saying what, where and when."""
     for key, array in value.items() if isinstance(value, dict) else [(None, value)]:
-        bad = ~torch.isfinite(torch.as_tensor(array))
+        array = array.detach().cpu().numpy() if isinstance(array, torch.Tensor) else np.asarray(array)
+        bad = ~np.isfinite(array)  # numpy: read-only env arrays stay untouched (torch.as_tensor warns on them)
         if bad.any():
-            index = tuple(torch.nonzero(bad)[0].tolist())
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
             what = name if key is None else f"{name} of {key}"
             when = f"at global_step {global_step}"
             if iteration is not None:
                 when = f"at iteration {iteration}, global_step {global_step}"
             raise FloatingPointError(
-                f"{what} became non-finite ({torch.as_tensor(array)[index].item()} at index {list(index)}, "
-                f"{int(bad.sum())} of {bad.numel()} entries) {when}"
+                f"{what} became non-finite ({array[index].item()} at index {list(index)}, "
+                f"{int(bad.sum())} of {bad.size} entries) {when}"
             )
 
 
@@ -477,6 +491,24 @@ def clip_grad_norm_per_agent(params: list[nn.Parameter], max_norm: float) -> tor
     for p in params:
         p.grad.mul_(scale.view(-1, *([1] * (p.grad.dim() - 1))))
     return norms
+
+
+def step_agents(optimizer: torch.optim.Optimizer, params: list[nn.Parameter], update: torch.Tensor) -> None:
+    """`optimizer.step()` for the agents (leading axis) where `update` (N,) is True; the others keep their parameters
+    and Adam moments. A zero gradient is not enough: Adam's momentum would still move an agent that had no sample."""
+    if update.all():
+        optimizer.step()
+        return
+    frozen = ~update
+    kept = [
+        (p, p.data[frozen].clone(), {k: v[frozen].clone() for k, v in optimizer.state[p].items() if k != "step"})
+        for p in params
+    ]
+    optimizer.step()
+    for p, data, moments in kept:
+        p.data[frozen] = data
+        for key, value in moments.items():
+            optimizer.state[p][key][frozen] = value
 
 
 def save_gif(frames: list[np.ndarray], path: str, fps: float) -> None:
@@ -694,7 +726,13 @@ class Run:
                 f"{self.script} that keeps other state: {', '.join(k for k in self.saved if k not in BOOKKEEPING)})"
             )
         for name, target in objects.items():
-            (target.set_state if hasattr(target, "set_state") else target.load_state_dict)(self.saved[name])
+            if self.saved[name] is None:  # an env that cannot save its state (`save` stored None): episodes restart
+                print(f"note: {name} saved no state (this env cannot); the resumed run starts new episodes")
+            else:
+                try:
+                    (target.set_state if hasattr(target, "set_state") else target.load_state_dict)(self.saved[name])
+                except ValueError as error:  # e.g. an env state saved before a wrapper existed
+                    argument_error(f"--resume {self.args.resume!r}: {name}: {error}")
         self.restore_rng()
         return self.saved
 
@@ -723,8 +761,8 @@ class Run:
     def save(self, **state: Any) -> None:
         """Write the checkpoint: `state` (the script's networks, optimizers, envs, tensors...) and what resuming needs.
 
-        Objects with `state_dict()` (networks, optimizers) or `get_state()` (envs) are stored as what those return;
-        anything else as it is.
+        Objects with `state_dict()` (networks, optimizers) or `get_state()` (envs) are stored as what those return
+        (None for an env whose `get_state` raises NotImplementedError, e.g. StarCraft II); anything else as it is.
 
         Added here: the format version, script name, args, run name, wandb id, iteration, global step, RNG states and
         the sha256 of the input files named in `files`. A Ctrl-C that waited for this save stops the run afterwards.
@@ -734,7 +772,10 @@ class Run:
             if hasattr(value, "state_dict"):
                 state[name] = value.state_dict()
             elif hasattr(value, "get_state"):
-                state[name] = value.get_state()
+                try:
+                    state[name] = value.get_state()
+                except NotImplementedError:
+                    state[name] = None
         checkpoint = {
             **state,
             "format": CHECKPOINT_FORMAT,
@@ -751,6 +792,16 @@ class Run:
         self.last_saved = (self.model_path, global_step)
         if self.stop_requested:
             self._stop()
+
+    def print_progress(self, iteration: int, global_step: int, sps: int, **figures: float | torch.Tensor) -> None:
+        """Every `--log-interval` iterations and after the last: `iteration I/N global_step=G SPS=S name=value ...`
+        (`cleandpo.benchmark` reads this line to show a run's progress)."""
+        args = self.args
+        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
+            values = " ".join(f"{name}={float(value):.4g}" for name, value in figures.items())
+            print(
+                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} {values}", flush=True
+            )
 
     def log_per_agent(self, prefix: str, global_step: int, **values: torch.Tensor) -> None:
         """Log each (N,) tensor of `values` as `{prefix}/{name}/agent_{i}`, one TensorBoard scalar per agent."""

@@ -167,7 +167,7 @@ def test_resumed_run_matches_the_uninterrupted_one(script, tmp_path):
     assert got == expected
     final = torch.load(checkpoint, weights_only=False)
     assert final["global_step"] == 64 and final["iteration"] == 4
-    assert "obs_rms" in final and len(final["envs"]["env"]["copies"]) == 2
+    assert "obs_rms" in final["envs"] and len(final["envs"]["env"]["env"]["copies"]) == 2
 
 
 def test_a_checkpoint_of_the_other_script_a_changed_option_or_a_diverged_normaliser_is_rejected(tmp_path):
@@ -189,9 +189,10 @@ def test_a_checkpoint_of_the_other_script_a_changed_option_or_a_diverged_normali
     with pytest.raises(ValueError, match="--total-timesteps 16 is not beyond the saved global_step 16"):
         resume_args(saved, ippo.Args, {"total_timesteps": 16}, path, RESUME_MAY_CHANGE)
 
-    saved["obs_rms"]["var"][1, 0] = np.nan  # Gymnasium's float64 statistics are checked like the weights
+    saved["envs"]["obs_rms"]["agent_1"]["var"][0] = np.nan  # Gymnasium's float64 statistics are checked too
     torch.save(saved, checkpoint)
-    with pytest.raises(ValueError, match=r"holds non-finite values in obs_rms\.var: the saved run had diverged"):
+    where = r"envs\.obs_rms\.agent_1\.var"
+    with pytest.raises(ValueError, match=rf"holds non-finite values in {where}: the saved run had diverged"):
         load_checkpoint(path, "ippo_mamujoco.py")
     result = run_script("ippo_mamujoco", ["--resume", path, "--total-timesteps", "64"], tmp_path)
-    assert result.returncode == 2 and "non-finite values in obs_rms.var" in result.stderr, result.stderr
+    assert result.returncode == 2 and "non-finite values in envs.obs_rms.agent_1.var" in result.stderr, result.stderr

@@ -20,7 +20,10 @@ import torch.nn as nn
 from PIL import Image
 from scripts_support import ALGOS, WarmRun, load_script, run_module, scalars, start_python
 
+from cleandpo import wrappers
+from cleandpo.envs import mamujoco
 from cleandpo.run import check_script_args
+from cleandpo.vector import VectorEnv
 
 SCRIPTS = ("dpo_mamujoco", "ippo_mamujoco")
 TASKS = {"HalfCheetah": ["--env-id", "HalfCheetah", "--agent-conf", "3x2"], "Hopper": ["--env-id", "Hopper"]}
@@ -144,15 +147,14 @@ def test_copied_out_script_tracks_offline_captures_video_and_saves(script, tiny_
     # HalfCheetah 3x2 at obsk 2 observes 12, 13 and 11 numbers (docs/envs/mamujoco.md); 2 actions each
     agents = load_script(script).Agents([12, 13, 11], [2, 2, 2], hidden=128)
     agents.load_state_dict(checkpoint["agents"])
-    obs_rms = checkpoint["obs_rms"]  # Gymnasium's RunningMeanStd state: float64 mean and var, and the count
-    assert set(obs_rms) == {"mean", "var", "count"} and obs_rms["mean"].dtype == np.float64
-    # every observation acted on counts once: 2 copies x (1 reset + 64 / 2 steps) = 66, plus the 1e-4 prior
-    assert obs_rms["mean"].shape == (3, 13) and obs_rms["count"] == pytest.approx(66 + 1e-4)
-    # the padding of the smaller observations never varies: mean 0 and only the prior's vanishing variance left
-    padding = np.zeros((3, 13), dtype=bool)
-    padding[0, 12:], padding[2, 11:] = True, True
-    assert (obs_rms["mean"][padding] == 0).all() and (obs_rms["var"][padding] < 1e-5).all()
-    assert (obs_rms["var"][~padding] > 1e-5).all()
+    # Gymnasium's RunningMeanStd state per agent (cleandpo.wrappers.NormalizeVectorEnv): float64 mean, var, count
+    statistics = checkpoint["envs"]["obs_rms"]
+    assert list(statistics) == ["agent_0", "agent_1", "agent_2"]
+    for size, obs_rms in zip([12, 13, 11], statistics.values(), strict=True):
+        assert set(obs_rms) == {"mean", "var", "count"} and obs_rms["mean"].dtype == np.float64
+        # every observation acted on counts once: 2 copies x (1 reset + 64 / 2 steps) = 66, plus the 1e-4 prior
+        assert obs_rms["mean"].shape == (size,) and obs_rms["count"] == pytest.approx(66 + 1e-4)
+        assert (obs_rms["var"] > 1e-5).all()  # every entry of a HalfCheetah observation varies
 
     # the checkpoint evaluates from the command line, the script found by its name beside the installed package
     result = run_module("cleandpo.evaluate", [str(model), "--episodes", "3"], folder, dict(os.environ))
@@ -290,10 +292,11 @@ def test_first_minibatch_gradient_is_finite_at_zero_kl():
 
 
 def test_observation_statistics_are_gymnasiums_running_mean_std_over_everything_seen():
-    """The scripts feed Gymnasium's RunningMeanStd float64 copies of the padded float32 observations."""
+    """The scripts' NormalizeVectorEnv feeds Gymnasium's RunningMeanStd float64 copies of the float32 observations."""
     from gymnasium.wrappers.utils import RunningMeanStd
 
-    assert dpo.RunningMeanStd is RunningMeanStd and ippo.RunningMeanStd is RunningMeanStd
+    assert wrappers.RunningMeanStd is RunningMeanStd
+    assert dpo.NormalizeVectorEnv is ippo.NormalizeVectorEnv is wrappers.NormalizeVectorEnv
     rng = np.random.default_rng(0)
     batches = [rng.normal(3.0, 2.0, size=(n, 2, 4)).astype(np.float32) for n in (1, 5, 17, 8)]
     batches[0][:, 1, 3] = 7.0
@@ -317,18 +320,22 @@ def test_observation_statistics_are_gymnasiums_running_mean_std_over_everything_
     np.testing.assert_allclose(rms.var, var.numpy(), rtol=1e-13, atol=1e-15)
 
 
-def test_normalize_clips_keeps_float32_and_maps_constant_padding_to_zero():
+def test_normalize_clips_keeps_float32_and_maps_a_constant_input_to_zero():
+    envs = wrappers.NormalizeVectorEnv(VectorEnv(mamujoco.batched_env(1, "Hopper", "3x1", 1)), obs_clip=dpo.OBS_CLIP)
     rng = np.random.default_rng(1)
-    mean, var = rng.normal(size=(2, 4)), rng.uniform(0.5, 2.0, size=(2, 4))
-    x = rng.normal(3.0, 2.0, size=(6, 2, 4)).astype(np.float32)
-    expected = np.clip((x.astype(np.float64) - mean) / np.sqrt(var + 1e-8), -10, 10).astype(np.float32)
-    np.testing.assert_array_equal(dpo.normalize(x, mean, var), expected)
-    assert dpo.normalize(x, mean, var).dtype == np.float32
-    assert (dpo.normalize(np.full((1, 2, 4), 1e6, np.float32), mean, var) == dpo.OBS_CLIP).all()
-    assert (dpo.normalize(np.full((1, 2, 4), -1e6, np.float32), mean, var) == -dpo.OBS_CLIP).all()
-    padding = dpo.RunningMeanStd(shape=(3,))
-    padding.update(np.zeros((4, 3)))  # a constant input (the padding) normalises to exactly zero
-    assert (dpo.normalize(np.zeros((2, 3), np.float32), padding.mean, padding.var) == 0).all()
+    rms = envs.obs_rms["agent_0"]
+    size = rms.mean.shape[0]
+    rms.mean, rms.var = rng.normal(size=size), rng.uniform(0.5, 2.0, size=size)
+    x = rng.normal(3.0, 2.0, size=(6, size)).astype(np.float32)
+    expected = np.clip((x.astype(np.float64) - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10).astype(np.float32)
+    got = envs.normalize({"agent_0": x}, update=False)["agent_0"]
+    np.testing.assert_array_equal(got, expected)
+    assert got.dtype == np.float32 and rms.count == 1e-4  # `update=False` leaves the statistics alone
+    assert (envs.normalize({"agent_0": np.full((1, size), 1e6, np.float32)}, False)["agent_0"] == dpo.OBS_CLIP).all()
+    assert (envs.normalize({"agent_0": np.full((1, size), -1e6, np.float32)}, False)["agent_0"] == -dpo.OBS_CLIP).all()
+    rms.mean, rms.var, rms.count = np.zeros(size), np.ones(size), 1e-4
+    envs.normalize({"agent_0": np.zeros((4, size), np.float32)}, update=True)  # a constant input normalises to zero
+    assert (envs.normalize({"agent_0": np.zeros((2, size), np.float32)}, False)["agent_0"] == 0).all()
 
 
 def test_padded_obs_zero_pads_each_agent_to_the_largest():

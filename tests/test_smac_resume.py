@@ -41,9 +41,9 @@ def check_resume(script: str, saved_path: Path, resumed, whole) -> None:
     """`saved_path`: the run's checkpoint after iteration 2; `resumed` continued it to 3; `whole` ran 3 at once."""
     saved = torch.load(saved_path, weights_only=False)
     assert (saved["iteration"], saved["global_step"], saved["script"]) == (2, 2 * ITERATION, f"{script}.py")
-    steps = saved["envs"]["train"]["env"]["smax_state"][".state.step"]
+    steps = saved["envs"]["env"]["smax_state"][".state.step"]
     assert ((steps > 0) & (steps < 20)).all(), f"the checkpoint should fall mid-episode, at steps {steps}"
-    assert saved["envs"]["eval"] is not None  # saved right after a greedy evaluation
+    assert saved["eval_envs"] is not None  # saved right after a greedy evaluation
     assert f"at iteration 2, global_step {2 * ITERATION}" in resumed.result.stdout
     logged_whole, logged_split = learned(whole.folder), learned(resumed.folder)
     assert [s for s, _ in logged_whole["eval/win_rate"]] == [ITERATION, 2 * ITERATION, 3 * ITERATION]
@@ -140,12 +140,12 @@ def sc2_run(fake_sc2, tmp_path_factory) -> dict:
 
 def test_sc2_checkpoint_resumes_with_new_episodes_and_evaluates(sc2_run, fake_sc2):
     checkpoint = torch.load(sc2_run["kept"], weights_only=False)
-    assert checkpoint["envs"] == {"train": None, "eval": None}  # StarCraft II cannot save a game
+    assert checkpoint["envs"] is None and checkpoint["eval_envs"] is None  # StarCraft II cannot save a game
     assert checkpoint["args"]["backend_used"] == "sc2" and checkpoint["global_step"] == 20
 
     result = sc2_run["resumed"]
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "saves no env state; the resumed run starts new episodes" in result.stdout
+    assert "note: envs saved no state (this env cannot); the resumed run starts new episodes" in result.stdout
     assert "at iteration 2, global_step 20" in result.stdout
     logged = scalars(sc2_run["folder"])
     assert [s for s, _ in logged["eval/win_rate"]] == [10, 20, 30]

@@ -1,0 +1,89 @@
+"""cleandpo.wrappers.NormalizeVectorEnv on real MaMuJoCo copies, against the statistics computed by hand."""
+
+import numpy as np
+import pytest
+
+from cleandpo.envs import mamujoco
+from cleandpo.vector import VectorEnv
+from cleandpo.wrappers import NormalizeVectorEnv
+
+GAMMA, CLIP = 0.9, 10.0
+
+
+def make(num_envs: int = 2) -> VectorEnv:
+    return VectorEnv(mamujoco.batched_env(num_envs, "Hopper", "3x1", 1, max_episode_steps=20))
+
+
+def running_stats(history: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance of all of `history` combined with Gymnasium's RunningMeanStd prior (mean 0, var 1, count
+    1e-4), by the pooled-variance formula in one go: what its batch-by-batch updates compute, up to rounding."""
+    prior, n = 1e-4, len(history)
+    delta = history.mean(0)
+    mean = n * delta / (n + prior)
+    var = (prior * 1.0 + n * history.var(0) + delta**2 * prior * n / (n + prior)) / (n + prior)
+    return mean, var
+
+
+def random_actions(envs, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {a: rng.uniform(-1, 1, (envs.num_envs, *envs.single_action_spaces[a].shape)) for a in envs.agents}
+
+
+def test_observations_and_rewards_are_normalised_as_gymnasium_does_per_agent():
+    raw_envs, wrapped = make(), NormalizeVectorEnv(make(), obs_clip=CLIP, gamma=GAMMA)
+    raw_obs, _ = raw_envs.reset(seed=3)
+    obs, _ = wrapped.reset(seed=3)
+    seen = {a: [raw_obs[a]] for a in raw_envs.agents}  # every observation acted on, per agent
+    discounted, returns_seen, episodes_ended = np.zeros(2), [], 0
+    rng = np.random.default_rng(0)
+    for _ in range(30):  # through an episode end (20 steps): final_obs and the return reset are exercised
+        actions = random_actions(raw_envs, rng)
+        raw_obs, raw_rewards, _, _, raw_infos = raw_envs.step(actions)
+        obs, rewards, _, _, infos = wrapped.step(actions)
+        for a in raw_envs.agents:
+            mean, var = running_stats(np.concatenate(seen[a]))  # the statistics the final observation meets
+            expected_final = np.clip((raw_infos["final_obs"][a] - mean) / np.sqrt(var + 1e-8), -CLIP, CLIP)
+            np.testing.assert_allclose(infos["final_obs"][a], expected_final, rtol=1e-3, atol=1e-3)
+            seen[a].append(raw_obs[a])
+            mean, var = running_stats(np.concatenate(seen[a]))
+            expected = np.clip((raw_obs[a] - mean) / np.sqrt(var + 1e-8), -CLIP, CLIP)
+            assert obs[a].dtype == np.float32
+            np.testing.assert_allclose(obs[a], expected, rtol=1e-3, atol=1e-3)
+        discounted = discounted * GAMMA + raw_rewards["agent_0"]
+        returns_seen.append(discounted.copy())
+        scale = np.sqrt(running_stats(np.concatenate(returns_seen))[1] + 1e-8)
+        for a in raw_envs.agents:
+            np.testing.assert_allclose(rewards[a], raw_rewards[a] / scale, rtol=1e-3)
+        discounted[raw_infos["done"]] = 0.0
+        episodes_ended += raw_infos["done"].sum()
+        np.testing.assert_array_equal(infos["episode_return"], raw_infos["episode_return"])  # the raw return
+    assert episodes_ended >= 2  # the 20-step time limit (or a fall) ended episodes: final_obs and resets were met
+    assert wrapped.obs_rms["agent_0"].count == pytest.approx(2 * 31 + 1e-4)  # final_obs never counted
+
+
+def test_state_round_trip_freeze_and_a_state_from_before_the_wrapper():
+    envs = NormalizeVectorEnv(make(), gamma=GAMMA)
+    envs.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        envs.step(random_actions(envs, rng))
+    state = envs.get_state()
+    after = [envs.step(actions) for actions in [random_actions(envs, np.random.default_rng(2))] * 3]
+
+    restored = NormalizeVectorEnv(make(), gamma=GAMMA)
+    restored.reset(seed=9)
+    restored.set_state(state)
+    again = [restored.step(actions) for actions in [random_actions(restored, np.random.default_rng(2))] * 3]
+    for (obs, rewards, *_), (obs2, rewards2, *_) in zip(after, again, strict=True):
+        for a in envs.agents:
+            np.testing.assert_array_equal(obs[a], obs2[a])
+            np.testing.assert_array_equal(rewards[a], rewards2[a])
+
+    frozen = NormalizeVectorEnv(make(), gamma=GAMMA)
+    frozen.freeze(state)
+    frozen.reset(seed=4)
+    frozen.step(random_actions(frozen, rng))
+    assert frozen.obs_rms["agent_1"].count == state["obs_rms"]["agent_1"]["count"]  # evaluation never updates
+    np.testing.assert_array_equal(frozen.obs_rms["agent_1"].mean, state["obs_rms"]["agent_1"]["mean"])
+
+    with pytest.raises(ValueError, match="has no obs_rms, return_rms, discounted_return: it predates"):
+        restored.set_state(state["env"])  # a VectorEnv state saved before the wrapper
