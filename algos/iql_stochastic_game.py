@@ -190,13 +190,19 @@ if __name__ == "__main__":
     target_network.load_state_dict(q_network.state_dict())
     q_params = list(q_network.parameters())
 
-    # replay memory of joint transitions, axes (transition, agent, ...); the shared reward is stored once
-    rb_obs = np.zeros((args.buffer_size, num_agents, obs_size), dtype=np.float32)
-    rb_next_obs = np.zeros((args.buffer_size, num_agents, obs_size), dtype=np.float32)
+    # replay memory of joint transitions, axes (transition, agent); observations are one-hot states (the env's
+    # contract), so the memory keeps the state indices and builds the one-hot inputs of a sampled minibatch
+    one_hot = np.eye(obs_size, dtype=np.float32)
+    rb_obs = np.zeros((args.buffer_size, num_agents), dtype=np.int32)
+    rb_next_obs = np.zeros((args.buffer_size, num_agents), dtype=np.int32)
     rb_actions = np.zeros((args.buffer_size, num_agents), dtype=np.int64)
     rb_rewards = np.zeros((args.buffer_size, num_agents), dtype=np.float32)
     rb_terminated = np.zeros((args.buffer_size, num_agents), dtype=np.float32)
     rb_pos, rb_full = 0, False
+    replay = dict(  # the memory by the names its checkpoint stores
+        obs_states=rb_obs, next_obs_states=rb_next_obs, actions=rb_actions, rewards=rb_rewards, terminated=rb_terminated
+    )
+    stateful = dict(q_network=q_network, target_network=target_network, optimizer=optimizer, envs=envs)
 
     def stack(per_agent: dict[str, np.ndarray]) -> np.ndarray:
         return np.stack([per_agent[a] for a in agent_ids], axis=1)
@@ -210,15 +216,10 @@ if __name__ == "__main__":
     previous_true_return, non_decreasing, evaluations = None, 0, 0
     td_loss = old_val = torch.zeros(())
     if run.saved:  # continue exactly where the saved run stood
-        saved = run.restore(q_network=q_network, target_network=target_network, optimizer=optimizer, envs=envs)
-        replay = saved["replay"]
-        filled = len(replay["actions"])
-        # observations are one-hot states (the env's contract), so the memory is saved as state indices
-        rb_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["obs_states"]]
-        rb_next_obs[:filled] = np.eye(obs_size, dtype=np.float32)[replay["next_obs_states"]]
-        rb_actions[:filled], rb_rewards[:filled] = replay["actions"], replay["rewards"]
-        rb_terminated[:filled], rb_pos, rb_full = replay["terminated"], replay["pos"], replay["full"]
-        obs = saved["obs"]
+        saved = run.restore(**stateful)  # the state dicts of the networks, optimizer and envs
+        for name, array in replay.items():  # the filled part of the memory
+            array[: len(saved["replay"][name])] = saved["replay"][name]
+        rb_pos, rb_full, obs = saved["replay"]["pos"], saved["replay"]["full"], saved["obs"]
         start_vector_step, gradient_steps = saved["vector_step"] + 1, saved["gradient_steps"]
         episode_returns = list(saved["episode_returns"])
         previous_true_return, non_decreasing, evaluations = saved["monotonic"]
@@ -245,8 +246,8 @@ if __name__ == "__main__":
 
         # TRY NOT TO MODIFY: save data to replay buffer; the final observation, not the reset one, where a copy ended
         indices = (rb_pos + np.arange(args.num_envs)) % args.buffer_size
-        rb_obs[indices] = obs
-        rb_next_obs[indices] = stack(infos["final_obs"])
+        rb_obs[indices] = obs.argmax(-1)
+        rb_next_obs[indices] = stack(infos["final_obs"]).argmax(-1)
         rb_actions[indices] = actions
         rb_rewards[indices] = stack(rewards)
         rb_terminated[indices] = stack(terminations)  # truncation is not termination: it bootstraps
@@ -257,11 +258,11 @@ if __name__ == "__main__":
         # ALGO LOGIC: training.
         if global_step > args.learning_starts and vector_step % args.train_frequency == 0:
             batch = np.random.randint(args.buffer_size if rb_full else rb_pos, size=args.batch_size)
-            b_obs, b_next_obs = torch.as_tensor(rb_obs[batch], device=device), torch.as_tensor(rb_next_obs[batch])
+            b_obs, b_next_obs = torch.as_tensor(one_hot[rb_obs[batch]], device=device), one_hot[rb_next_obs[batch]]
             b_rewards, b_terminated = torch.as_tensor(rb_rewards[batch]), torch.as_tensor(rb_terminated[batch])
             b_actions = torch.as_tensor(rb_actions[batch], device=device)
             with torch.no_grad():
-                target_max = target_network(b_next_obs.to(device)).max(-1).values
+                target_max = target_network(torch.as_tensor(b_next_obs, device=device)).max(-1).values
                 td_target = b_rewards.to(device) + args.gamma * target_max * (1 - b_terminated.to(device))
             old_val = q_network(b_obs).gather(-1, b_actions.unsqueeze(-1)).squeeze(-1)
             td_loss = ((td_target - old_val) ** 2).mean(0)  # per agent
@@ -310,26 +311,10 @@ if __name__ == "__main__":
         due = (vector_step + 1) % args.save_interval == 0
         if run.checkpoint_now(global_step, None, last=vector_step == num_vector_steps - 1, due=due):
             filled = args.buffer_size if rb_full else rb_pos
-            run.save(
-                vector_step=vector_step,
-                gradient_steps=gradient_steps,
-                q_network=q_network,
-                target_network=target_network,
-                optimizer=optimizer,
-                replay={
-                    "obs_states": rb_obs[:filled].argmax(-1).astype(np.int32),
-                    "next_obs_states": rb_next_obs[:filled].argmax(-1).astype(np.int32),
-                    "actions": rb_actions[:filled].copy(),
-                    "rewards": rb_rewards[:filled].copy(),
-                    "terminated": rb_terminated[:filled].copy(),
-                    "pos": rb_pos,
-                    "full": rb_full,
-                },
-                envs=envs,
-                obs=obs,
-                episode_returns=list(episode_returns),
-                monotonic=(previous_true_return, non_decreasing, evaluations),
-            )
+            memory = {name: array[:filled] for name, array in replay.items()} | {"pos": rb_pos, "full": rb_full}
+            counters = dict(vector_step=vector_step, gradient_steps=gradient_steps, episode_returns=episode_returns)
+            monotonic = (previous_true_return, non_decreasing, evaluations)
+            run.save(**stateful, **counters, replay=memory, obs=obs, monotonic=monotonic)
 
     true_return = game.policy_return(greedy_policy_table(q_network, game.num_states, num_agents, device))
     print(
