@@ -221,13 +221,10 @@ if __name__ == "__main__":
     stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...); agents' smaller obs and actions are zero-padded
-    obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
-    actions = torch.zeros((args.num_steps, args.num_envs, num_agents, action_size), device=device)
-    logprobs = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    means = torch.zeros((args.num_steps, args.num_envs, num_agents, action_size), device=device)
-    rewards = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    steps = (args.num_steps, args.num_envs, num_agents)
+    obs = torch.zeros((*steps, obs_size), device=device)
+    actions, means = (torch.zeros((*steps, action_size), device=device) for _ in range(2))
+    logprobs, rewards, dones, values = (torch.zeros(steps, device=device) for _ in range(4))
 
     def to_tensor(per_agent: dict[str, np.ndarray]) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=torch.float32, device=device)
@@ -273,9 +270,8 @@ if __name__ == "__main__":
 
             # TRY NOT TO MODIFY: execute the game and log data.
             action_np = action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i, : action_sizes[i]] for i, a in enumerate(agent_ids)}
-            )
+            env_actions = {a: action_np[:, i, : action_sizes[i]] for i, a in enumerate(agent_ids)}
+            next_obs_np, reward, terminations, truncations, infos = envs.step(env_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             rewards[step] = to_tensor(reward)
@@ -301,24 +297,16 @@ if __name__ == "__main__":
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
-                if t == args.num_steps - 1:
-                    nextnonterminal = 1.0 - next_done
-                    nextvalues = next_value
-                else:
-                    nextnonterminal = 1.0 - dones[t + 1]
-                    nextvalues = values[t + 1]
+                nextnonterminal = 1.0 - (next_done if t == args.num_steps - 1 else dones[t + 1])
+                nextvalues = next_value if t == args.num_steps - 1 else values[t + 1]
                 delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
                 advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
             returns = advantages + values
 
         # flatten the batch, keeping the agent axis: (batch, agent, ...)
-        b_obs = obs.reshape(-1, num_agents, obs_size)
-        b_logprobs = logprobs.reshape(-1, num_agents)
-        b_actions = actions.reshape(-1, num_agents, action_size)
-        b_means = means.reshape(-1, num_agents, action_size)
+        b_obs, b_actions, b_means = (x.reshape(-1, num_agents, x.shape[-1]) for x in (obs, actions, means))
+        b_logprobs, b_advantages, b_returns = (x.reshape(-1, num_agents) for x in (logprobs, advantages, returns))
         b_old_logstd = agents.actor_logstd.detach().clone()  # (N, A): the policy's before this update
-        b_advantages = advantages.reshape(-1, num_agents)
-        b_returns = returns.reshape(-1, num_agents)
 
         # Optimizing the policy and value network
         update_start = time.time()
@@ -333,10 +321,8 @@ if __name__ == "__main__":
                 newlogprob = gaussian_logprob(b_actions[mb_inds], new_mean, new_logstd, agents.action_mask)
                 logratio = newlogprob - b_logprobs[mb_inds]
                 ratio = logratio.exp()
-                entropy = gaussian_entropy(new_logstd, agents.action_mask)
 
-                with torch.no_grad():
-                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                with torch.no_grad():  # calculate approx_kl http://joschu.net/blog/kl-approx.html
                     approx_kl = ((ratio - 1) - logratio).mean()
                     clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
 
@@ -344,15 +330,13 @@ if __name__ == "__main__":
                 if args.norm_adv:
                     mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
 
-                # Policy loss, per agent
+                # policy and value losses, per agent
                 kl = gaussian_kl(b_means[mb_inds], b_old_logstd, new_mean, new_logstd, agents.action_mask)
                 pg_loss, mb_kl = ppo_policy_loss(ratio, mb_advantages, args.clip_coef), kl.detach().mean(0)
-
-                # Value loss, per agent
                 v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
 
                 # agents' losses are summed: their parameters are disjoint, so each gets only its own gradient
-                entropy_loss = entropy.mean(0)
+                entropy_loss = gaussian_entropy(new_logstd, agents.action_mask).mean(0)
                 loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
                 check_finite("loss", loss, iteration, global_step)
 
