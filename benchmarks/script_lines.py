@@ -110,12 +110,12 @@ def main(paths: list[str]) -> None:
     show = "--show" in paths  # print every line with its class first
     paths = [p for p in paths if p != "--show"]
     files = [Path(p) for p in paths] or sorted(Path(__file__).resolve().parent.parent.glob("algos/*.py"))
-    print(f"{'script':28} {'lines':>6} {'options':>8} {'algorithm':>10} {'infra':>6} {'infra/algorithm':>16}")
+    print(f"{'script':34} {'lines':>6} {'options':>8} {'algorithm':>10} {'infra':>6} {'infra/algorithm':>16}")
     for path in files:
         counts = classify(path.read_text(), show)
         ratio = counts["infrastructure"] / max(counts["algorithm"], 1)
         print(
-            f"{path.name:28} {counts['total']:>6} {counts['options']:>8} {counts['algorithm']:>10} "
+            f"{path.name:34} {counts['total']:>6} {counts['options']:>8} {counts['algorithm']:>10} "
             f"{counts['infrastructure']:>6} {ratio:>16.2f}"
         )
 

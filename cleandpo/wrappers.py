@@ -29,7 +29,10 @@ class NormalizeVectorEnv:
     def __init__(self, envs: Any, obs_clip: float = 10.0, gamma: float | None = None):
         self.envs, self.obs_clip, self.gamma = envs, obs_clip, gamma
         self.update_statistics = True
-        self.obs_rms = {a: RunningMeanStd(shape=envs.single_observation_spaces[a].shape) for a in envs.agents}
+        self.sizes = [envs.single_observation_spaces[a].shape[0] for a in envs.agents]
+        # all agents' statistics in one (agent, entry) array, smaller observations zero-padded: one update per step
+        # (one RunningMeanStd per agent costs 3x to 8x more per step, e.g. 1 ms for Humanoid's 17 agents)
+        self.obs_rms = RunningMeanStd(shape=(len(self.sizes), max(self.sizes)))
         self.return_rms = RunningMeanStd(shape=())
         self.discounted_return = np.zeros(envs.num_envs)
 
@@ -38,14 +41,15 @@ class NormalizeVectorEnv:
 
     def normalize(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, np.ndarray]:
         """Each agent's observations (env, obs) normalised by its statistics, updated by them first if `update`."""
-        normalized = {}
-        for agent, raw in obs.items():
-            rms = self.obs_rms[agent]
-            if update:
-                rms.update(raw.astype(np.float64))
-            normalized[agent] = np.clip((raw - rms.mean) / np.sqrt(rms.var + 1e-8), -self.obs_clip, self.obs_clip)
-            normalized[agent] = normalized[agent].astype(np.float32)
-        return normalized
+        agents = self.envs.agents
+        padded = np.zeros((len(obs[agents[0]]), len(agents), self.obs_rms.mean.shape[1]), dtype=np.float32)
+        for i, (agent, size) in enumerate(zip(agents, self.sizes, strict=True)):
+            padded[:, i, :size] = obs[agent]
+        if update:
+            self.obs_rms.update(padded.astype(np.float64))
+        normalized = (padded - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)  # padding: 0 / std = 0
+        normalized = np.clip(normalized, -self.obs_clip, self.obs_clip).astype(np.float32)
+        return {agent: normalized[:, i, :size] for i, (agent, size) in enumerate(zip(agents, self.sizes, strict=True))}
 
     def reset(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         obs, infos = self.envs.reset(seed=seed)
@@ -64,9 +68,13 @@ class NormalizeVectorEnv:
         return self.normalize(obs, self.update_statistics), rewards, terminations, truncations, infos
 
     def statistics(self) -> dict[str, Any]:
-        """The running statistics alone (Gymnasium's RunningMeanStd fields: mean, var, count)."""
+        """The running statistics alone, per agent (Gymnasium's RunningMeanStd fields: mean, var, count)."""
+        rms = self.obs_rms
         return {
-            "obs_rms": {agent: dict(vars(rms)) for agent, rms in self.obs_rms.items()},
+            "obs_rms": {
+                agent: {"mean": rms.mean[i, :size].copy(), "var": rms.var[i, :size].copy(), "count": rms.count}
+                for i, (agent, size) in enumerate(zip(self.envs.agents, self.sizes, strict=True))
+            },
             "return_rms": dict(vars(self.return_rms)),
             "discounted_return": self.discounted_return.copy(),
         }
@@ -84,8 +92,11 @@ class NormalizeVectorEnv:
 
     def freeze(self, state: dict[str, Any], frozen: bool = True) -> None:
         """Take the statistics of a saved state (`get_state`'s); `frozen`: never update them (for evaluation)."""
-        for agent, rms in self.obs_rms.items():
-            vars(rms).update(state["obs_rms"][agent])
+        rms, saved = self.obs_rms, state["obs_rms"]
+        rms.count = saved[self.envs.agents[0]]["count"]
+        rms.mean, rms.var = np.zeros_like(rms.mean), np.full_like(rms.var, 1e-4 / rms.count)  # the padding's values
+        for i, (agent, size) in enumerate(zip(self.envs.agents, self.sizes, strict=True)):
+            rms.mean[i, :size], rms.var[i, :size] = saved[agent]["mean"], saved[agent]["var"]
         vars(self.return_rms).update(state["return_rms"])
         self.discounted_return = np.array(state["discounted_return"], dtype=np.float64)
         self.update_statistics = not frozen

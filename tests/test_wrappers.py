@@ -57,7 +57,7 @@ def test_observations_and_rewards_are_normalised_as_gymnasium_does_per_agent():
         episodes_ended += raw_infos["done"].sum()
         np.testing.assert_array_equal(infos["episode_return"], raw_infos["episode_return"])  # the raw return
     assert episodes_ended >= 2  # the 20-step time limit (or a fall) ended episodes: final_obs and resets were met
-    assert wrapped.obs_rms["agent_0"].count == pytest.approx(2 * 31 + 1e-4)  # final_obs never counted
+    assert wrapped.obs_rms.count == pytest.approx(2 * 31 + 1e-4)  # final_obs never counted
 
 
 def test_state_round_trip_freeze_and_a_state_from_before_the_wrapper():
@@ -82,8 +82,10 @@ def test_state_round_trip_freeze_and_a_state_from_before_the_wrapper():
     frozen.freeze(state)
     frozen.reset(seed=4)
     frozen.step(random_actions(frozen, rng))
-    assert frozen.obs_rms["agent_1"].count == state["obs_rms"]["agent_1"]["count"]  # evaluation never updates
-    np.testing.assert_array_equal(frozen.obs_rms["agent_1"].mean, state["obs_rms"]["agent_1"]["mean"])
+    assert frozen.obs_rms.count == state["obs_rms"]["agent_1"]["count"]  # evaluation never updates
+    saved_mean = frozen.statistics()["obs_rms"]["agent_1"]["mean"]
+    assert saved_mean.shape == frozen.single_observation_spaces["agent_1"].shape  # each agent's own size, unpadded
+    np.testing.assert_array_equal(saved_mean, state["obs_rms"]["agent_1"]["mean"])
 
     with pytest.raises(ValueError, match="has no obs_rms, return_rms, discounted_return: it predates"):
         restored.set_state(state["env"])  # a VectorEnv state saved before the wrapper
