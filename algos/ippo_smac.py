@@ -209,20 +209,18 @@ if __name__ == "__main__":
     stateful = dict(agents=agents, optimizer=optimizer, envs=envs, eval_envs=eval_envs)  # what a checkpoint keeps
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...)
-    obs = torch.zeros((args.num_steps, args.num_envs, num_agents, obs_size), device=device)
-    masks = torch.zeros((args.num_steps, args.num_envs, num_agents, num_actions), dtype=torch.bool, device=device)
-    alives = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    actions = torch.zeros((args.num_steps, args.num_envs, num_agents), dtype=torch.long, device=device)
-    logprobs = torch.zeros((args.num_steps, args.num_envs, num_agents, num_actions), device=device)
-    rewards = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    dones = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
-    values = torch.zeros((args.num_steps, args.num_envs, num_agents), device=device)
+    steps = (args.num_steps, args.num_envs, num_agents)
+    obs = torch.zeros((*steps, obs_size), device=device)
+    masks = torch.zeros((*steps, num_actions), dtype=torch.bool, device=device)
+    actions = torch.zeros(steps, dtype=torch.long, device=device)
+    logprobs = torch.zeros((*steps, num_actions), device=device)
+    alives, rewards, dones, values = (torch.zeros(steps, device=device) for _ in range(4))
 
     def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=dtype, device=device)
 
     def greedy(obs: dict[str, np.ndarray], infos: dict) -> dict[str, np.ndarray]:
-        """Each agent's most probable legal action: the greedy joint policy of the evaluations."""
+        """Each agent's most probable legal action: the evaluations' policy, one episode per copy of `eval_envs`."""
         with torch.no_grad():
             logprobs = agents.get_logprobs(to_tensor(obs), to_tensor(infos["action_mask"], torch.bool))
         return {a: logprobs[:, i].argmax(-1).cpu().numpy() for i, a in enumerate(agent_ids)}
@@ -270,9 +268,8 @@ if __name__ == "__main__":
             # TRY NOT TO MODIFY: execute the game and log data.
             action_np = action.cpu().numpy()
             env_start = time.time()
-            next_obs_np, reward, terminations, truncations, infos = envs.step(
-                {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            )
+            env_actions = {a: action_np[:, i] for i, a in enumerate(agent_ids)}
+            next_obs_np, reward, terminations, truncations, infos = envs.step(env_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
             env_seconds += time.time() - env_start
@@ -305,24 +302,17 @@ if __name__ == "__main__":
             advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
-                if t == args.num_steps - 1:
-                    nextnonterminal = 1.0 - next_done
-                    nextvalues = next_value
-                else:
-                    nextnonterminal = 1.0 - dones[t + 1]
-                    nextvalues = values[t + 1]
+                nextnonterminal = 1.0 - (next_done if t == args.num_steps - 1 else dones[t + 1])
+                nextvalues = next_value if t == args.num_steps - 1 else values[t + 1]
                 delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
                 advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
             returns = advantages + values
 
         # flatten the batch, keeping the agent axis: (batch, agent, ...)
-        b_obs = obs.reshape(-1, num_agents, obs_size)
-        b_masks = masks.reshape(-1, num_agents, num_actions)
-        b_alives = alives.reshape(-1, num_agents)
-        b_logprobs = logprobs.reshape(-1, num_agents, num_actions)
-        b_actions = actions.reshape(-1, num_agents)
-        b_advantages = advantages.reshape(-1, num_agents)
-        b_returns = returns.reshape(-1, num_agents)
+        b_obs, b_masks, b_logprobs = (x.reshape(-1, num_agents, x.shape[-1]) for x in (obs, masks, logprobs))
+        b_alives, b_actions, b_advantages, b_returns = (
+            x.reshape(-1, num_agents) for x in (alives, actions, advantages, returns)
+        )
 
         # Optimizing the policy and value network
         update_start = time.time()
@@ -341,8 +331,7 @@ if __name__ == "__main__":
                 ratio = logratio.exp()
                 entropy = masked_entropy(new_logprobs, mb_masks)
 
-                with torch.no_grad():
-                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                with torch.no_grad():  # calculate approx_kl http://joschu.net/blog/kl-approx.html
                     approx_kl = masked_mean((ratio - 1) - logratio, mb_alive).mean()
                     clipfracs += [masked_mean(((ratio - 1.0).abs() > args.clip_coef).float(), mb_alive).mean().item()]
 
@@ -352,12 +341,10 @@ if __name__ == "__main__":
                     adv_std = masked_mean((mb_advantages - adv_mean) ** 2, mb_alive).sqrt()
                     mb_advantages = (mb_advantages - adv_mean) / (adv_std + 1e-8)
 
-                # Policy loss, per agent
+                # policy and value losses, per agent, over its alive samples only (like the entropy term)
                 kl = masked_categorical_kl(mb_old_logprobs, new_logprobs, mb_masks)
                 pg_loss = ppo_policy_loss(ratio, mb_advantages, mb_alive, args.clip_coef)
                 mb_kl = masked_mean(kl.detach(), mb_alive)  # logged only
-
-                # Value loss, per agent, over its alive samples only (like the policy and entropy terms)
                 v_loss = 0.5 * masked_mean((newvalue - b_returns[mb_inds]) ** 2, mb_alive)
 
                 # agents' losses are summed: their parameters are disjoint, so each gets only its own gradient
@@ -378,8 +365,7 @@ if __name__ == "__main__":
 
         eval_start = time.time()
         if iteration % args.eval_interval == 0 or iteration == args.num_iterations:
-            # one episode per copy of eval_envs from a reset; their random stream goes on, so each sees new battles
-            battles = episode_per_copy(eval_envs, greedy, keys=("episode_return", "battle_won"))
+            battles = episode_per_copy(eval_envs, greedy, keys=("episode_return", "battle_won"))  # new ones each time
             eval_return, eval_win_rate = battles["episode_return"].mean(), battles["battle_won"].mean()
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             writer.add_scalar("eval/win_rate", eval_win_rate, global_step)
