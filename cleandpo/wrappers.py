@@ -20,9 +20,10 @@ class NormalizeVectorEnv:
     - Observations: every observation the agents act on (after `reset`, after `step`) first updates its agent's
       statistics, then is mapped to `clip((obs - mean) / sqrt(var + 1e-8), -obs_clip, obs_clip)` as float32.
       `infos["final_obs"]` (the last observation of a finished episode) is normalised too, without updating.
+      A step with a non-finite observation does not update them, so the NaN stays where the env put it.
     - Rewards (with `gamma`): divided by the running std of the discounted return, Gymnasium's `NormalizeReward`.
       The team reward is every agent's reward, so the first agent's return gives one scale for all agents.
-      `infos["episode_return"]` stays the raw return.
+      `infos["episode_return"]` stays the raw return; a non-finite reward does not enter the running return.
     Everything else (agents, spaces, `env`, `close`, ...) is the wrapped VectorEnv's.
     """
 
@@ -45,7 +46,7 @@ class NormalizeVectorEnv:
         padded = np.zeros((len(obs[agents[0]]), len(agents), self.obs_rms.mean.shape[1]), dtype=np.float32)
         for i, (agent, size) in enumerate(zip(agents, self.sizes, strict=True)):
             padded[:, i, :size] = obs[agent]
-        if update:
+        if update and np.isfinite(padded).all():  # a NaN stays in its entry for the script's finite check to name
             self.obs_rms.update(padded.astype(np.float64))
         normalized = (padded - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)  # padding: 0 / std = 0
         normalized = np.clip(normalized, -self.obs_clip, self.obs_clip).astype(np.float32)
@@ -59,7 +60,9 @@ class NormalizeVectorEnv:
         obs, rewards, terminations, truncations, infos = self.envs.step(actions)
         infos = {**infos, "final_obs": self.normalize(infos["final_obs"], update=False)}  # by the stats acted on
         if self.gamma is not None:
-            self.discounted_return = self.discounted_return * self.gamma + rewards[self.envs.agents[0]]
+            team_reward = rewards[self.envs.agents[0]]
+            finite = np.isfinite(team_reward)  # a NaN reward stays in its entry for the script's finite check to name
+            self.discounted_return = self.discounted_return * self.gamma + np.where(finite, team_reward, 0.0)
             if self.update_statistics:
                 self.return_rms.update(self.discounted_return)
             scale = float(np.sqrt(self.return_rms.var + 1e-8))

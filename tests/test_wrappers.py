@@ -89,3 +89,26 @@ def test_state_round_trip_freeze_and_a_state_from_before_the_wrapper():
 
     with pytest.raises(ValueError, match="has no obs_rms, return_rms, discounted_return: it predates"):
         restored.set_state(state["env"])  # a VectorEnv state saved before the wrapper
+
+
+def test_a_non_finite_observation_or_reward_stays_in_its_entry_and_never_enters_the_statistics():
+    envs = NormalizeVectorEnv(make(), gamma=GAMMA)
+    envs.reset(seed=2)
+    before = envs.get_state()
+    poisoned_obs = {a: np.ones((2, *envs.single_observation_spaces[a].shape), np.float32) for a in envs.agents}
+    poisoned_obs["agent_1"][1, 2] = np.nan
+    normalized = envs.normalize(poisoned_obs, update=True)
+    assert np.isnan(normalized["agent_1"][1, 2]) and np.isnan(normalized["agent_1"]).sum() == 1
+    assert all(np.isfinite(normalized[a]).all() for a in ("agent_0", "agent_2"))
+    assert envs.obs_rms.count == before["obs_rms"]["agent_0"]["count"]  # the statistics skipped this step
+
+    real_step = envs.envs.step
+
+    def step_with_a_nan_reward(actions):  # the real step, its team reward NaN in copy 0 (agent_0's drives the return)
+        obs, rewards, *rest = real_step(actions)
+        return (obs, {**rewards, "agent_0": np.array([np.nan, 1.0], np.float32)}, *rest)
+
+    envs.envs.step = step_with_a_nan_reward
+    _, rewards, *_ = envs.step(random_actions(envs, np.random.default_rng(3)))
+    assert np.isnan(rewards["agent_0"][0]) and np.isfinite(rewards["agent_0"][1])
+    assert np.isfinite(envs.discounted_return).all() and np.isfinite(envs.return_rms.var)
