@@ -182,7 +182,17 @@ TRIGGERS = {
     "game-file-changed": lambda tmp: changed_game_file(tmp),
     "buffer-size": lambda tmp: script_args("iql_stochastic_game", buffer_size=8),
     "evaluate-script": lambda tmp: evaluate.load_script({"script": "no_such_script.py"}, None),
+    "env-state-layout": lambda tmp: normalized_mujoco().set_state(normalized_mujoco().envs.get_state()),
 }
+
+
+def normalized_mujoco():
+    """The MaMuJoCo scripts' env: copies of Hopper 3x1 behind cleandpo.wrappers.NormalizeVectorEnv."""
+    from cleandpo.envs import mamujoco
+    from cleandpo.vector import VectorEnv
+    from cleandpo.wrappers import NormalizeVectorEnv
+
+    return NormalizeVectorEnv(VectorEnv(mamujoco.batched_env(1, "Hopper", "3x1", 1)))
 
 
 def documented_rows() -> dict[str, str]:

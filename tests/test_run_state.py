@@ -104,3 +104,80 @@ def test_an_option_a_checkpoint_predates_takes_its_default_only_if_it_changes_no
     del saved["hidden_size"]
     with pytest.raises(ValueError, match="without --hidden-size; give each on the command line"):
         saved_args({"args": saved, "script": "dpo_mpe.py"}, module.Args)
+
+
+class UnsaveableEnv:
+    """An env that cannot save its state, like StarCraft II (`cleandpo.envs.smac`'s SC2 backend)."""
+
+    def get_state(self):
+        raise NotImplementedError("StarCraft II cannot save a game")
+
+    def set_state(self, state):
+        raise AssertionError("a state saved as None must never be set")
+
+
+class StrictEnv:
+    """An env whose `set_state` refuses a state of another layout, as NormalizeVectorEnv does."""
+
+    def get_state(self):
+        return {"env": 1}
+
+    def set_state(self, state):
+        raise ValueError("the saved env state has no obs_rms: it predates NormalizeVectorEnv")
+
+
+def test_an_env_that_cannot_save_is_stored_as_none_and_resumes_with_a_note(make_run, capsys):
+    run = make_run("dpo_mpe", [*TINY, "--total-timesteps", "40", "--save-model"])
+    run.open()
+    assert run.checkpoint_now(20, 1, last=True)
+    run.save(envs=UnsaveableEnv(), beta1=torch.tensor([0.5]))
+    run.close()
+    assert torch.load(run.model_path, weights_only=False)["envs"] is None
+
+    resumed = make_run("dpo_mpe", ["--resume", run.model_path])
+    resumed.open()
+    saved = resumed.restore(envs=UnsaveableEnv())
+    assert saved["envs"] is None
+    assert "note: envs saved no state (this env cannot); the resumed run starts new episodes" in capsys.readouterr().out
+    resumed.close()
+
+
+def test_an_env_state_its_env_refuses_is_one_argument_error_line(make_run, capsys):
+    run = make_run("dpo_mpe", [*TINY, "--total-timesteps", "40", "--save-model"])
+    run.open()
+    assert run.checkpoint_now(20, 1, last=True)
+    run.save(envs=StrictEnv())
+    run.close()
+
+    resumed = make_run("dpo_mpe", ["--resume", run.model_path])
+    resumed.open()
+    with pytest.raises(SystemExit) as exit_:
+        resumed.restore(envs=StrictEnv())
+    assert exit_.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == (
+        f"error: --resume {run.model_path!r}: envs: the saved env state has no obs_rms: it predates NormalizeVectorEnv"
+    )
+    resumed.close()
+
+
+def test_progress_lines_every_log_interval_and_after_the_last_iteration(make_run, capsys):
+    run = make_run("dpo_mpe", [*TINY, "--total-timesteps", "100", "--log-interval", "2"])  # 5 iterations of 20 steps
+    run.args.num_iterations = 5
+    for iteration in range(1, 6):
+        run.print_progress(iteration, 20 * iteration, 123, episodic_return=-12.3456, kl=torch.tensor(0.000123456))
+    lines = capsys.readouterr().out.strip().splitlines()[-3:]
+    assert lines == [
+        f"iteration {i}/5 global_step={20 * i} SPS=123 episodic_return=-12.35 kl=0.0001235" for i in (2, 4, 5)
+    ]
+
+
+def test_require_choice_names_the_option_the_value_and_the_choices():
+    from types import SimpleNamespace
+
+    from cleandpo.run import require_choice
+
+    require_choice(SimpleNamespace(env_id="Hopper"), "env_id", ["HalfCheetah", "Hopper"])
+    require_choice(SimpleNamespace(agent_conf=None), "agent_conf", ["3x1"])  # None: the option's own default
+    with pytest.raises(ValueError, match=r"^--env-id 'Swimmer' is not a robot; valid: HalfCheetah, Hopper$"):
+        require_choice(SimpleNamespace(env_id="Swimmer"), "env_id", ["HalfCheetah", "Hopper"], "is not a robot")
