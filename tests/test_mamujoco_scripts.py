@@ -323,19 +323,27 @@ def test_observation_statistics_are_gymnasiums_running_mean_std_over_everything_
 def test_normalize_clips_keeps_float32_and_maps_a_constant_input_to_zero():
     envs = wrappers.NormalizeVectorEnv(VectorEnv(mamujoco.batched_env(1, "Hopper", "3x1", 1)), obs_clip=dpo.OBS_CLIP)
     rng = np.random.default_rng(1)
-    rms = envs.obs_rms["agent_0"]
-    size = rms.mean.shape[0]
-    rms.mean, rms.var = rng.normal(size=size), rng.uniform(0.5, 2.0, size=size)
-    x = rng.normal(3.0, 2.0, size=(6, size)).astype(np.float32)
-    expected = np.clip((x.astype(np.float64) - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10).astype(np.float32)
-    got = envs.normalize({"agent_0": x}, update=False)["agent_0"]
-    np.testing.assert_array_equal(got, expected)
+    rms = envs.obs_rms  # all agents' statistics, (agent, entry), smaller observations zero-padded
+    size = envs.single_observation_spaces["agent_0"].shape[0]
+    rms.mean, rms.var = rng.normal(size=rms.mean.shape), rng.uniform(0.5, 2.0, size=rms.var.shape)
+    obs = {
+        a: rng.normal(3.0, 2.0, size=(6, envs.single_observation_spaces[a].shape[0])).astype(np.float32)
+        for a in envs.agents
+    }
+    expected = np.clip(
+        (obs["agent_0"].astype(np.float64) - rms.mean[0, :size]) / np.sqrt(rms.var[0, :size] + 1e-8), -10, 10
+    )
+    got = envs.normalize(obs, update=False)["agent_0"]
+    np.testing.assert_array_equal(got, expected.astype(np.float32))
     assert got.dtype == np.float32 and rms.count == 1e-4  # `update=False` leaves the statistics alone
-    assert (envs.normalize({"agent_0": np.full((1, size), 1e6, np.float32)}, False)["agent_0"] == dpo.OBS_CLIP).all()
-    assert (envs.normalize({"agent_0": np.full((1, size), -1e6, np.float32)}, False)["agent_0"] == -dpo.OBS_CLIP).all()
-    rms.mean, rms.var, rms.count = np.zeros(size), np.ones(size), 1e-4
-    envs.normalize({"agent_0": np.zeros((4, size), np.float32)}, update=True)  # a constant input normalises to zero
-    assert (envs.normalize({"agent_0": np.zeros((2, size), np.float32)}, False)["agent_0"] == 0).all()
+    extreme = {a: np.full_like(x, 1e6) for a, x in obs.items()}
+    assert all((x == dpo.OBS_CLIP).all() for x in envs.normalize(extreme, update=False).values())
+    extreme = {a: np.full_like(x, -1e6) for a, x in obs.items()}
+    assert all((x == -dpo.OBS_CLIP).all() for x in envs.normalize(extreme, update=False).values())
+    rms.mean, rms.var, rms.count = np.zeros_like(rms.mean), np.ones_like(rms.var), 1e-4
+    constant = {a: np.zeros((4, x.shape[1]), np.float32) for a, x in obs.items()}
+    envs.normalize(constant, update=True)  # a constant input normalises to exactly zero
+    assert all((x == 0).all() for x in envs.normalize(constant, update=False).values())
 
 
 def test_padded_obs_zero_pads_each_agent_to_the_largest():
