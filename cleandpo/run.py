@@ -72,7 +72,9 @@ import torch
 import torch.nn as nn
 
 # bump when the layout of a checkpoint changes incompatibly; 2 (2026-12-17): one Adam optimizer per script (`optimizer`)
-# where format 1 had `actor_optimizer` and `critic_optimizer`, and SMAC's env states always as `envs` {train, eval}
+# where format 1 had `actor_optimizer` and `critic_optimizer`. Later the same day, without a bump (one family each,
+# refused in one line by `Run.restore`'s own checks): SMAC's env states as `envs` and `eval_envs` (None where the env
+# cannot save), MaMuJoCo's normalisation statistics inside `envs` (cleandpo.wrappers.NormalizeVectorEnv)
 CHECKPOINT_FORMAT = 2
 # options a resumed run may change: they decide how long the run goes on, how often it reports or saves, where it is
 # tracked and how many threads compute it, never what it computes
