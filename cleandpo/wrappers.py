@@ -38,6 +38,8 @@ class NormalizeVectorEnv:
         self.discounted_return = np.zeros(envs.num_envs)
 
     def __getattr__(self, name: str) -> Any:
+        if name == "envs":  # not set yet (copy, unpickling): never look it up on itself, which would recurse
+            raise AttributeError(name)
         return getattr(self.envs, name)
 
     def normalize(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, np.ndarray]:

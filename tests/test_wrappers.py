@@ -112,3 +112,14 @@ def test_a_non_finite_observation_or_reward_stays_in_its_entry_and_never_enters_
     _, rewards, *_ = envs.step(random_actions(envs, np.random.default_rng(3)))
     assert np.isnan(rewards["agent_0"][0]) and np.isfinite(rewards["agent_0"][1])
     assert np.isfinite(envs.discounted_return).all() and np.isfinite(envs.return_rms.var)
+
+
+def test_the_wrapper_copies_and_pickles_like_the_env_it_wraps():
+    import copy
+    import pickle
+
+    envs = NormalizeVectorEnv(make(1), gamma=GAMMA)
+    envs.reset(seed=5)
+    clone = copy.deepcopy(envs)  # an instance built without __init__ first asks for attributes it does not have yet
+    assert clone.agents == envs.agents and clone.obs_rms.count == envs.obs_rms.count
+    assert pickle.loads(pickle.dumps(envs)).num_envs == 1
