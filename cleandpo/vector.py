@@ -32,14 +32,15 @@ def check_int(name: str, value: Any, minimum: int, why: str = "") -> int:
 
 def check_seed(seed: Any) -> int | None:
     """`seed` if it is None or an integer >= 0 (what numpy's generators accept), else a ValueError naming it."""
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0):
-        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
-    return None if seed is None else int(seed)
+    return None if seed is None else check_int("seed", seed, 0, " (or None)")
 
 
-def memory_bytes() -> int:
-    """This machine's physical memory (what a table must fit in)."""
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+def check_memory(needed: float, what: str, fix: str) -> None:
+    """Refuse, before allocating, what needs more than this machine's physical memory: `what` needs `needed` bytes."""
+    available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if needed > available:
+        gib = f"about {needed / 2**30:.3g} GiB, more than this machine's {available / 2**30:.0f} GiB"
+        raise ValueError(f"{what} {gib}; {fix}")
 
 
 def check_state_keys(state: Any, required: Sequence[str], what: str) -> None:

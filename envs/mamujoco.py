@@ -7,6 +7,7 @@ The paper's tasks and every partition of Gymnasium-Robotics' ``mamujoco_v1``. Ea
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
@@ -25,7 +26,7 @@ from cleandpo.envs._mamujoco_partitions import (
     SCENARIOS,
     Scenario,
 )
-from cleandpo.vector import BatchedEnv, check_int, check_state_keys, restore_rng, stack_agent_infos
+from cleandpo.vector import LoopedParallelEnv, check_int, check_state_keys, restore_rng, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -142,6 +143,7 @@ class MaMuJoCoEnv(ParallelEnv):
         if observation_mode == "full_state":
             dim = self.state_space.shape[0]
             self._labels = {agent: [f"state[{i}]" for i in range(dim)] for agent in self.possible_agents}
+            self._obs_slices = [(agent, 0, dim) for agent in self.possible_agents]
         else:
             self._build_gather(spec, joint_info)
         self._observation_spaces = {
@@ -390,7 +392,7 @@ class MaMuJoCoEnv(ParallelEnv):
         self.gym_env.close()
 
 
-class BatchedMaMuJoCo(BatchedEnv):
+class BatchedMaMuJoCo(LoopedParallelEnv):
     """`num_envs` copies stepped in one loop: what `VectorEnv(LoopedParallelEnv([MaMuJoCoEnv...]))` gives, bit for bit
     (tested), without per-copy, per-agent dicts: actions of all copies joined, ordered and clipped as one array, one
     `step_global` per copy, observations gathered as one array. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode`,
@@ -400,32 +402,17 @@ class BatchedMaMuJoCo(BatchedEnv):
     def __init__(self, num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any):
         num_envs = check_int("num_envs", num_envs, 1)
         rendering = {key: kwargs.pop(key) for key in ("render_mode", "width", "height") if key in kwargs}
-        self.copies = [
-            MaMuJoCoEnv(scenario, agent_conf, agent_obsk, **kwargs, **(rendering if i == 0 else {}))
-            for i in range(num_envs)
-        ]
-        first = self.copies[0]
-        self.num_envs = int(num_envs)
-        self.possible_agents = list(first.possible_agents)
-        self.metadata = first.metadata
-        self.render_mode = first.render_mode
+        make = functools.partial(MaMuJoCoEnv, scenario, agent_conf, agent_obsk, **kwargs)
+        super().__init__([functools.partial(make, **rendering)] + [make] * (num_envs - 1))
+        first = self.envs[0]
         self.state_space = first.state_space
         self._full_state = first.observation_mode == "full_state"
-        self._obs_slices = [(agent, 0, first.state_space.shape[0]) for agent in self.possible_agents]
-        if not self._full_state:
-            self._obs_slices = list(first._obs_slices)
-        width = max(hi for _, _, hi in self._obs_slices)
+        self._obs_slices = list(first._obs_slices)
         self._to_actuator, self._low, self._high = first._to_actuator, first._low, first._high
         # the gather index into the v5 observation, where that is every agent's source (the default: see `_locate`)
         self._gather = first._gather if first.observation_mode == "obsk" and not first._source_names else None
-        self._seed_rng = np.random.default_rng()
+        width = max(hi for _, _, hi in self._obs_slices)
         self._obs = np.zeros((self.num_envs, width), dtype=np.float32)  # replaced, never written in place
-
-    def observation_space(self, agent: str) -> gymnasium.spaces.Box:
-        return self.copies[0].observation_space(agent)
-
-    def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        return self.copies[0].action_space(agent)
 
     def _observation_row(self, copy: MaMuJoCoEnv, state: np.ndarray) -> np.ndarray:
         return state if self._full_state else copy._gathered(state)
@@ -438,13 +425,13 @@ class BatchedMaMuJoCo(BatchedEnv):
     def _reset(self, env_mask: np.ndarray, seed: int | None):
         if seed is not None:
             self._seed_rng = np.random.default_rng(seed)
-        infos_per_env: list[dict] = [{} for _ in self.copies]
+        infos_per_env: list[dict] = [{} for _ in self.envs]
         obs = self._obs.copy()  # arrays handed out earlier (e.g. as final_obs) must not change
         for i in np.flatnonzero(env_mask):
-            copy_seed = int(self._seed_rng.integers(2**31 - 1))  # the same stream as LoopedParallelEnv's
-            state, info = self.copies[i].gym_env.reset(seed=copy_seed)
-            self.copies[i]._after_reset(state)
-            obs[i] = self._observation_row(self.copies[i], state)
+            copy_seed = int(self._seed_rng.integers(2**31 - 1))
+            state, info = self.envs[i].gym_env.reset(seed=copy_seed)
+            self.envs[i]._after_reset(state)
+            obs[i] = self._observation_row(self.envs[i], state)
             infos_per_env[i] = {self.possible_agents[0]: info}
         self._obs = obs
         return self._split(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
@@ -459,13 +446,13 @@ class BatchedMaMuJoCo(BatchedEnv):
         terminated = np.empty(self.num_envs, dtype=bool)
         truncated = np.empty(self.num_envs, dtype=bool)
         infos = []
-        for i, copy in enumerate(self.copies):
+        for i, copy in enumerate(self.envs):
             states[i], reward[i], terminated[i], truncated[i], info = copy.step_global(action[i])
             infos.append(info)
         if self._gather is not None:  # every observation indexes the v5 observation: one gather for all copies
             self._obs = states[:, self._gather].astype(np.float32)
         else:
-            self._obs = np.stack([self._observation_row(copy, copy._state) for copy in self.copies], dtype=np.float32)
+            self._obs = np.stack([self._observation_row(copy, copy._state) for copy in self.envs], dtype=np.float32)
         for shared in (reward, terminated, truncated):
             shared.flags.writeable = False  # one array serves every agent (they share reward and done)
         return (
@@ -491,12 +478,12 @@ class BatchedMaMuJoCo(BatchedEnv):
 
     def state(self) -> np.ndarray:
         """The v5 observation of every copy, (num_envs, state_dim)."""
-        return np.stack([copy.state() for copy in self.copies])
+        return np.stack([copy.state() for copy in self.envs])
 
     def get_state(self) -> dict[str, Any]:
         """Every copy's `MaMuJoCoEnv.get_state()`, the observations and the reset-seed stream."""
         return {
-            "copies": [copy.get_state() for copy in self.copies],
+            "copies": [copy.get_state() for copy in self.envs],
             "obs": self._obs.copy(),
             "seed_rng": self._seed_rng.bit_generator.state,
         }
@@ -509,18 +496,11 @@ class BatchedMaMuJoCo(BatchedEnv):
             raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")
         obs = _finite_array(state["obs"], self._obs.shape, "the saved observations").astype(np.float32)
         seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
-        checked = [copy._check_state(copy_state) for copy, copy_state in zip(self.copies, state["copies"], strict=True)]
-        for copy, copy_checked in zip(self.copies, checked, strict=True):
+        checked = [copy._check_state(copy_state) for copy, copy_state in zip(self.envs, state["copies"], strict=True)]
+        for copy, copy_checked in zip(self.envs, checked, strict=True):
             copy._apply_state(copy_checked)
         self._obs, self._seed_rng = obs, seed_rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
-
-    def render(self) -> np.ndarray | None:
-        return self.copies[0].render()
-
-    def close(self) -> None:
-        for copy in self.copies:
-            copy.close()
 
 
 def batched_env(num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any) -> BatchedMaMuJoCo:

@@ -16,7 +16,7 @@ import gymnasium
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_state_keys, memory_bytes, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_memory, check_state_keys, restore_rng
 
 TASKS = ("simple_spread", "line_control", "circle_control")
 
@@ -117,20 +117,6 @@ def _check_float(name: str, value: Any, positive: bool, allow_inf: bool = False)
     return value
 
 
-def _check_memory(num_envs: int, num_agents: int, obs_dim: int) -> None:
-    """Refuse, before allocating, a batch whose step would not fit in memory: the contact forces' (N, pairs) table
-    and (E, N, pairs) float64 temporary grow with the cube of the agent count."""
-    pairs = num_agents * (num_agents - 1) // 2
-    needed = 8 * num_agents * pairs * (1 + num_envs) + 4 * num_envs * num_agents * obs_dim + 64 * num_envs * pairs
-    available = memory_bytes()
-    if needed > available:
-        raise ValueError(
-            f"num_agents={num_agents} with num_envs={num_envs} needs about {needed / 2**30:.3g} GiB to step (the "
-            f"contact forces grow with num_envs * num_agents^3), more than this machine's {available / 2**30:.0f} "
-            "GiB; use fewer agents or copies"
-        )
-
-
 class MPEEnv(BatchedEnv):
     """`num_envs` copies of one MPE task. Public state (writable, e.g. to place agents in tests): ``positions`` and
     ``velocities`` (E, N, 2), ``landmarks`` (E, L, 2), ``t`` (E,) steps taken this episode."""
@@ -166,7 +152,11 @@ class MPEEnv(BatchedEnv):
 
         n, num_landmarks = self.num_agents, self.num_landmarks
         obs_dim = 4 + 2 * num_landmarks + 2 * (n - 1)
-        _check_memory(self.num_envs, n, obs_dim)
+        # the contact forces' (N, pairs) table and (E, N, pairs) float64 temporary grow with the cube of the agent count
+        pairs = n * (n - 1) // 2
+        needed = 8 * n * pairs * (1 + self.num_envs) + 4 * self.num_envs * n * obs_dim + 64 * self.num_envs * pairs
+        what, why = f"num_agents={n} with num_envs={self.num_envs} needs", "the contact forces grow with num_envs * N^3"
+        check_memory(needed, what, f"{why}; use fewer agents or copies")
         self.possible_agents = [f"agent_{i}" for i in range(n)]
         self._observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), dtype=np.float32)
         self._action_space = gymnasium.spaces.Discrete(len(ACTION_MEANINGS))

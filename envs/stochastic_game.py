@@ -17,7 +17,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_state_keys, memory_bytes, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_memory, check_state_keys, restore_rng
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,13 +127,9 @@ class StochasticGame:
         horizon = num_states if horizon is None else check_int("horizon (episode length)", horizon, 1)
         # the float32 transition table (S, A^N, S), in log2 so that absurd sizes cost nothing to estimate
         log2_bytes = 2 + 2 * math.log2(num_states) + num_agents * math.log2(num_actions)
-        if log2_bytes > math.log2(memory_bytes()):
-            gib = 2.0 ** (log2_bytes - 30) if log2_bytes < 1000 else math.inf
-            raise ValueError(
-                f"num_states={num_states}, num_agents={num_agents}, num_actions={num_actions} need a transition table "
-                f"of S^2 * A^N float32 = {gib:.3g} GiB, more than this machine's "
-                f"{memory_bytes() / 2**30:.0f} GiB; use fewer agents, actions or states"
-            )
+        sizes = f"num_states={num_states}, num_agents={num_agents}, num_actions={num_actions} need a transition table"
+        needed = 2.0**log2_bytes if log2_bytes < 1000 else math.inf
+        check_memory(needed, f"{sizes} of S^2 * A^N float32 =", "use fewer agents, actions or states")
         return _generate_cached(seed, num_states, num_agents, num_actions, horizon)
 
     def optimal_return(self) -> tuple[float, np.ndarray]:
@@ -212,12 +208,8 @@ class StochasticGameEnv(BatchedEnv):
             raise TypeError(f"game must be a StochasticGame, got {type(game).__name__}")
         self.game = game
         self.num_envs = check_int("num_envs", num_envs, 1)
-        step_bytes = 16 * self.num_envs * game.num_states  # the one-hot observations and the transition rows' cdf
-        if step_bytes > memory_bytes():
-            raise ValueError(
-                f"num_envs={num_envs} copies of a {game.num_states}-state game need about {step_bytes / 2**30:.3g} GiB "
-                f"per step, more than this machine's {memory_bytes() / 2**30:.0f} GiB; use fewer copies"
-            )
+        what = f"num_envs={num_envs} copies of a {game.num_states}-state game need per step"
+        check_memory(16 * self.num_envs * game.num_states, what, "use fewer copies")  # one-hot obs, transition cdf
         self.possible_agents = [f"agent_{i}" for i in range(game.num_agents)]
         self._observation_space = gymnasium.spaces.Box(0.0, 1.0, (game.num_states,), dtype=np.float32)
         self._action_space = gymnasium.spaces.Discrete(game.num_actions)
