@@ -48,23 +48,17 @@ def sc2_path() -> Path:
 def _smac_problem() -> str | None:
     """Why oxwhirl/smac cannot be imported, or None when it can."""
     try:
-        top = importlib.util.find_spec("smac")
-    except (ImportError, ValueError):
-        top = None
-    if top is None:
-        return f"the SMAC Python package is not installed ({SMAC_INSTALL})"
-    try:
-        has_env = importlib.util.find_spec("smac.env") is not None
-    except Exception as error:  # a broken third-party package may raise anything on import
-        return f"importing the installed `smac` package failed: {type(error).__name__}: {error}"
-    if not has_env:
-        return (
-            f"the installed `smac` package ({top.origin}) is not oxwhirl/smac: the PyPI package named `smac` is an "
-            f"unrelated hyperparameter optimiser (SMAC3); uninstall it and run {SMAC_INSTALL}"
-        )
-    try:
         importlib.import_module("smac.env")
-    except Exception as error:
+    except Exception as error:  # a broken third-party package may raise anything on import
+        missing = error.name if isinstance(error, ModuleNotFoundError) else None
+        if missing == "smac":
+            return f"the SMAC Python package is not installed ({SMAC_INSTALL})"
+        if missing == "smac.env":
+            return (
+                f"the installed `smac` package ({getattr(sys.modules.get('smac'), '__file__', None)}) is not "
+                "oxwhirl/smac: the PyPI package named `smac` is an unrelated hyperparameter optimiser (SMAC3); "
+                f"uninstall it and run {SMAC_INSTALL}"
+            )
         return f"`import smac.env` failed: {type(error).__name__}: {error}"
     return None
 
@@ -134,6 +128,13 @@ class SMACEnvBase(BatchedEnv):
     action_meanings: list[str]
     episode_limit: int
     check_action_mask: bool  # an attribute, so a test harness may switch it off for an existing env
+
+    def _settings(self, map_name: str, num_envs: int, check_action_mask: bool, render_mode: str | None) -> int:
+        """What both constructors take alike: checked, stored, and `num_envs` as an int."""
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None ({self.backend} rendering is not wrapped), got {render_mode!r}")
+        self.map_name, self.check_action_mask = map_name, bool(check_action_mask)
+        return check_int("num_envs", num_envs, 1)
 
     def _setup(self, num_envs: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> None:
         self.num_envs = num_envs
@@ -381,17 +382,13 @@ class SMAXEnv(SMACEnvBase):
         import jax
         import jax.numpy as jnp
 
-        num_envs = check_int("num_envs", num_envs, 1)
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (SMAX rendering is not wrapped), got {render_mode!r}")
+        num_envs = self._settings(map_name, num_envs, check_action_mask, render_mode)
         smax = _import_smax()
         _check_smax_map(map_name)
         valid = set(inspect.signature(smax.SMAX.__init__).parameters) | {"enemy_shoots", "attack_mode"}
         _check_backend_kwargs(smax_kwargs, valid - {"self"}, _SMAX_MANAGED, "SMAX (HeuristicEnemySMAX)")
         default_limit = inspect.signature(smax.SMAX.__init__).parameters["max_steps"].default
         self.episode_limit = default_limit if episode_limit is None else check_int("episode_limit", episode_limit, 1)
-        self.map_name = map_name
-        self.check_action_mask = bool(check_action_mask)
         self._core = _smax_core(map_name, smax_kwargs)
         core = self._core
         self.n_enemies = core.n_enemies
@@ -522,15 +519,11 @@ class SC2Env(SMACEnvBase):
         render_mode: str | None = None,
         **sc2_kwargs: Any,
     ):
-        num_envs = check_int("num_envs", num_envs, 1)
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (StarCraft II rendering is not wrapped), got {render_mode!r}")
+        num_envs = self._settings(map_name, num_envs, check_action_mask, render_mode)
         _check_sc2_map(map_name, StarCraft2NotFoundError)
         starcraft2_env = importlib.import_module("smac.env").StarCraft2Env
         valid = set(inspect.signature(starcraft2_env.__init__).parameters) - {"self"}
         _check_backend_kwargs(sc2_kwargs, valid, _SC2_MANAGED, "SMAC's StarCraft2Env")
-        self.map_name = map_name
-        self.check_action_mask = bool(check_action_mask)
         self._make = functools.partial(starcraft2_env, map_name=map_name, continuing_episode=True, **sc2_kwargs)
         self._episode_limit_override = None if episode_limit is None else check_int("episode_limit", episode_limit, 1)
         seeds = [None] * num_envs if seed is None else _copy_seeds(seed, num_envs)
