@@ -31,14 +31,12 @@ Curves = dict[str, dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]]  # task 
 def run_files(root: Path) -> dict[tuple[str, str, int], Path]:
     """(task, algo, seed) -> the run's file under `root`; a run folder's full scalars.csv wins over its CSV export."""
     files: dict[tuple[str, str, int], Path] = {}
-    for path in sorted(Path(root).glob("*/*/seed_*.csv.gz")):
-        seed = path.name.removeprefix("seed_").removesuffix(".csv.gz")
-        if seed.isdigit():
-            files[(path.parent.parent.name, path.parent.name, int(seed))] = path
-    for path in sorted(Path(root).glob("*/*/seed_*/scalars.csv")):
-        seed = path.parent.name.removeprefix("seed_")
-        if seed.isdigit():
-            files[(path.parent.parent.parent.name, path.parent.parent.name, int(seed))] = path
+    for pattern in ("*/*/seed_*.csv.gz", "*/*/seed_*/scalars.csv"):
+        for path in sorted(Path(root).glob(pattern)):
+            run = path if path.name.endswith(".csv.gz") else path.parent  # seed_<n>.csv.gz or seed_<n>/
+            seed = run.name.removeprefix("seed_").removesuffix(".csv.gz")
+            if seed.isdigit():
+                files[(run.parent.parent.name, run.parent.name, int(seed))] = path
     return files
 
 
@@ -106,15 +104,14 @@ def on_grid(runs: dict[int, tuple[np.ndarray, np.ndarray]], points: int = 100) -
 
 def final_scores(curves: Curves, final_fraction: float = 0.1) -> dict[str, dict[str, np.ndarray]]:
     """Per task and algorithm, each seed's mean over the last `final_fraction` of its logged points."""
-    scores: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
-    for task, algos in curves.items():
-        for algo, runs in algos.items():
-            finals = []
-            for _, values in runs.values():
-                tail = max(1, int(np.ceil(final_fraction * len(values))))
-                finals.append(values[-tail:].mean())
-            scores[task][algo] = np.array(finals)
-    return scores
+
+    def final(values: np.ndarray) -> float:
+        return values[-max(1, int(np.ceil(final_fraction * len(values)))) :].mean()
+
+    return {
+        task: {algo: np.array([final(values) for _, values in runs.values()]) for algo, runs in algos.items()}
+        for task, algos in curves.items()
+    }
 
 
 def normalised(scores: dict[str, dict[str, np.ndarray]], references: dict[str, tuple[float, float]] | None) -> dict:
@@ -155,19 +152,11 @@ def aggregate_table(
 
 def table_row(task: str, algo: str, matrix: np.ndarray, reps: int) -> dict:
     """One table row from a (seeds, tasks) matrix of final scores."""
-    points, intervals = {}, {}
+    row = {"task": task, "algo": algo, "seeds": matrix.shape[0]}
     for name, statistic in (("mean", lambda scores: np.array([np.mean(scores)])), ("iqm", iqm_statistic)):
         point, interval = interval_estimates({algo: matrix}, statistic, reps)
-        points[name], intervals[name] = float(point[algo][0]), tuple(float(x) for x in interval[algo][:, 0])
-    return {
-        "task": task,
-        "algo": algo,
-        "seeds": matrix.shape[0],
-        "mean": points["mean"],
-        "mean_ci": intervals["mean"],
-        "iqm": points["iqm"],
-        "iqm_ci": intervals["iqm"],
-    }
+        row[name], row[f"{name}_ci"] = float(point[algo][0]), tuple(float(x) for x in interval[algo][:, 0])
+    return row
 
 
 def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, reps: int = 10_000) -> list[dict]:
@@ -273,20 +262,29 @@ def plot(
     return paths
 
 
-def parse_references(entries: list[str]) -> dict[str, tuple[float, float]]:
-    references = {}
+def parse_pairs(option: str, entries: list[str], example: str, convert=str) -> dict:
+    """``KEY=VALUE`` entries of `option`, each VALUE through `convert`; a ValueError quotes a malformed entry."""
+    pairs = {}
     for entry in entries:
-        task, sep, pair = entry.partition("=")
+        key, sep, value = entry.partition("=")
         try:
-            low, high = (float(x) for x in pair.split(","))
+            pairs[key] = convert(value)
         except ValueError:
-            raise ValueError(
-                f"--reference {entry!r} must look like 'TASK=LOW,HIGH' (e.g. 'simple_spread=-19,-3.3')"
-            ) from None
-        if not sep or low == high:
-            raise ValueError(f"--reference {entry!r} must look like 'TASK=LOW,HIGH' with LOW != HIGH")
-        references[task] = (low, high)
-    return references
+            sep = ""
+        if not sep or not key or not value:
+            raise ValueError(f"{option} {entry!r} must look like {example}")
+    return pairs
+
+
+def parse_references(entries: list[str]) -> dict[str, tuple[float, float]]:
+    def low_high(pair: str) -> tuple[float, float]:
+        low, high = (float(x) for x in pair.split(","))
+        if low == high:
+            raise ValueError
+        return low, high
+
+    example = "'TASK=LOW,HIGH' with LOW != HIGH (e.g. 'simple_spread=-19,-3.3')"
+    return parse_pairs("--reference", entries, example, low_high)
 
 
 def parse_hlines(entries: list[str] | None, tasks: list[str]) -> float | dict[str, float] | None:
@@ -298,29 +296,16 @@ def parse_hlines(entries: list[str] | None, tasks: list[str]) -> float | dict[st
             return float(entries[0])
         except ValueError:
             raise ValueError(f"--hline {entries[0]!r} must be a number or 'TASK=VALUE' entries") from None
-    levels = {}
-    for entry in entries:
-        task, sep, value = entry.partition("=")
-        try:
-            levels[task] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise ValueError(f"--hline {entry!r} must look like 'TASK=VALUE' (e.g. 'simple_spread=-19.5')")
+    levels = parse_pairs("--hline", entries, "'TASK=VALUE' (e.g. 'simple_spread=-19.5')", float)
+    for task in levels:
         if task not in tasks:
-            raise ValueError(f"--hline {entry!r}: {task!r} is not a task here; tasks: {', '.join(tasks)}")
+            raise ValueError(f"--hline {task}={levels[task]}: {task!r} is not a task here; tasks: {', '.join(tasks)}")
     return levels
 
 
 def parse_renames(entries: list[str]) -> dict[str, str]:
     """``OLD=NEW`` entries (relabel an algorithm in the figure and table)."""
-    renames = {}
-    for entry in entries:
-        old, sep, new = entry.partition("=")
-        if not sep or not old or not new:
-            raise ValueError(f"--rename {entry!r} must look like 'OLD=NEW' (e.g. 'DPO=d_target 0.1')")
-        renames[old] = new
-    return renames
+    return parse_pairs("--rename", entries, "'OLD=NEW' (e.g. 'DPO=d_target 0.1')")
 
 
 def main(argv: list[str] | None = None) -> int:
