@@ -23,10 +23,12 @@ AgentArrays = dict[str, np.ndarray]
 StepResult = tuple[AgentArrays, AgentArrays, AgentArrays, AgentArrays, dict[str, Any]]
 
 
-def check_int(name: str, value: Any, minimum: int, why: str = "") -> int:
-    """`value` as an int if it is an integer (not a bool or float) >= `minimum`, else a ValueError naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}{why}, got {value!r}")
+def check_int(name: str, value: Any, minimum: int, why: str = "", maximum: int | None = None) -> int:
+    """`value` as an int if an integer (not a bool or float) in [minimum, maximum], else a ValueError naming it."""
+    top = value if maximum is None else maximum
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not minimum <= value <= top:
+        valid = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} must be an integer {valid}{why}, got {value!r}")
     return int(value)
 
 

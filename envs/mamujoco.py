@@ -11,7 +11,7 @@ import functools
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium
@@ -84,11 +84,8 @@ class MaMuJoCoEnv(ParallelEnv):
         check_int("agent_obsk", agent_obsk, 0)
         # every depth up to agent_obsk is a list built here (a huge value ran out of memory, issue 16); a path between
         # two of the model's joints has at most len(joints) - 1 hops, so a larger depth would see nothing more
-        if agent_obsk > len(spec.joints) - 1:
-            raise ValueError(
-                f"agent_obsk must be an integer in [0, {len(spec.joints) - 1}] for {scenario} ({len(spec.joints)} "
-                f"joints: {len(spec.joints) - 1} hops reach as far as any path goes), got {agent_obsk!r}"
-            )
+        hops = f" for {scenario} ({len(spec.joints)} joints: {len(spec.joints) - 1} hops reach as far as any path goes)"
+        check_int("agent_obsk", agent_obsk, 0, hops, maximum=len(spec.joints) - 1)
         if observation_mode not in OBSERVATION_MODES:
             raise ValueError(f"unknown observation_mode {observation_mode!r}; valid choices: {list(OBSERVATION_MODES)}")
         if render_mode is not None and render_mode not in RENDER_MODES:
@@ -320,10 +317,10 @@ class MaMuJoCoEnv(ParallelEnv):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned for this task; checked whole before anything changes."""
-        self._apply_state(self._check_state(state))
+        self._checked_state(state)()
 
-    def _check_state(self, state: Any) -> dict[str, Any]:
-        """The parts of a saved state, validated (ValueError naming the part otherwise); changes nothing."""
+    def _checked_state(self, state: Any) -> Callable[[], None]:
+        """Validate a saved state (a ValueError naming the part otherwise) and return what restores it."""
         required = ("scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state")
         check_state_keys(state, required, "MaMuJoCoEnv")
         if (saved := (state["scenario"], state["agent_conf"])) != (self.scenario, self.agent_conf):
@@ -331,12 +328,9 @@ class MaMuJoCoEnv(ParallelEnv):
         agents = state["agents"]
         if not isinstance(agents, list | tuple) or not all(agent in self.possible_agents for agent in agents):
             raise ValueError(f"the state's agents {agents!r} are not agents of this env: {self.possible_agents}")
-        steps = state["elapsed_steps"]
         limit = self.max_episode_steps  # a step count past the limit is no state this env can be in
-        beyond = limit is not None and isinstance(steps, int | np.integer) and steps > limit
-        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 0 or beyond:
-            valid = ">= 0" if limit is None else f"in [0, {limit}] (the episode limit)"
-            raise ValueError(f"the state's elapsed_steps must be an integer {valid}, got {steps!r}")
+        why = "" if limit is None else " (the episode limit)"
+        steps = check_int("the state's elapsed_steps", state["elapsed_steps"], 0, why, maximum=limit)
         if not isinstance(state["mujoco"], dict) or not isinstance(state["kinematics"], dict):
             raise ValueError("the state's 'mujoco' and 'kinematics' entries must be dicts of arrays (from get_state())")
         model, data = self.gym_env.model, self.gym_env.data
@@ -351,39 +345,27 @@ class MaMuJoCoEnv(ParallelEnv):
                 if size:
                     raise ValueError(f"the state lacks MuJoCo's {name!r} component (saved by another MuJoCo version?)")
                 continue
-            arrays[name] = _finite_array(state["mujoco"][name], (size,), f"MuJoCo state component {name!r}")
+            arrays[bit] = _finite_array(state["mujoco"][name], (size,), f"MuJoCo state component {name!r}")
         poses = {
             name: _finite_array(state["kinematics"].get(name), getattr(data, name).shape, f"saved body poses {name!r}")
             for name in _STEP_READS
         }
         rng = None if state["np_random"] is None else restore_rng(state["np_random"], "the state's np_random")
         saved_obs = None if state["state"] is None else _finite_array(state["state"], self.state_space.shape, "state")
-        seed = state.get("np_random_seed")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
-            raise ValueError(f"the state's np_random_seed must be None or an integer, got {seed!r}")
-        return {
-            "arrays": arrays,
-            "poses": poses,
-            "elapsed_steps": int(steps),
-            "rng": rng,
-            "seed": seed,
-            "agents": list(agents),
-            "state": saved_obs,
-        }
+        seed = state.get("np_random_seed")  # Gymnasium's: None (never seeded), -1 (a generator set directly) or a seed
+        seed = None if seed is None else check_int("the state's np_random_seed", seed, -1, " (or None)")
 
-    def _apply_state(self, checked: dict[str, Any]) -> None:
-        model, data = self.gym_env.model, self.gym_env.data
-        components = dict(_mujoco_components())
-        for name, values in checked["arrays"].items():
-            mujoco.mj_setState(model, data, values, components[name])
-        mujoco.mj_forward(model, data)  # derived quantities of the restored state, e.g. for rendering
-        for name, values in checked["poses"].items():
-            getattr(data, name)[:] = values
-        self.elapsed_steps = checked["elapsed_steps"]
-        self.gym_env._np_random = checked["rng"]  # the private field: the public property would create one if None
-        self.gym_env._np_random_seed = checked["seed"]
-        self.agents = checked["agents"]
-        self._state = checked["state"]
+        def restore() -> None:
+            for bit, values in arrays.items():
+                mujoco.mj_setState(model, data, values, bit)
+            mujoco.mj_forward(model, data)  # derived quantities of the restored state, e.g. for rendering
+            for name, values in poses.items():
+                getattr(data, name)[:] = values
+            self.elapsed_steps, self.agents, self._state = steps, list(agents), saved_obs
+            self.gym_env._np_random = rng  # the private field: the public property would create one if None
+            self.gym_env._np_random_seed = seed
+
+        return restore
 
     def render(self) -> np.ndarray | None:
         return self.gym_env.render()
@@ -496,9 +478,9 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
             raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")
         obs = _finite_array(state["obs"], self._obs.shape, "the saved observations").astype(np.float32)
         seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
-        checked = [copy._check_state(copy_state) for copy, copy_state in zip(self.envs, state["copies"], strict=True)]
-        for copy, copy_checked in zip(self.envs, checked, strict=True):
-            copy._apply_state(copy_checked)
+        restores = [copy._checked_state(saved) for copy, saved in zip(self.envs, state["copies"], strict=True)]
+        for restore in restores:
+            restore()
         self._obs, self._seed_rng = obs, seed_rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
