@@ -45,11 +45,28 @@ def check_memory(needed: float, what: str, fix: str) -> None:
         raise ValueError(f"{what} {gib}; {fix}")
 
 
-def check_state_keys(state: Any, required: Sequence[str], what: str) -> None:
+def check_keys(state: Any, required: Sequence[str], what: str) -> None:
     """A ValueError unless `state` is a dict holding every key of `required` (the start of every `set_state`)."""
     if not isinstance(state, dict) or not set(required) <= state.keys():
         missing = sorted(set(required) - state.keys()) if isinstance(state, dict) else sorted(required)
         raise ValueError(f"not a {what} state (a dict from get_state()): a {type(state).__name__} lacking {missing}")
+
+
+def saved_array(value: Any, what: str, shape: tuple[int, ...], high: int | None = None) -> np.ndarray:
+    """A `set_state` input as finite numbers of `shape` (float64) or, given `high`, integers in [0, high] (int64), or
+    a ValueError naming `what` and what was wrong."""
+    try:
+        array = np.asarray(value)
+    except ValueError as error:  # e.g. ragged nested lists
+        raise ValueError(f"{what} must be an array of shape {tuple(shape)}: {error}") from None
+    wanted = "finite numbers" if high is None else f"integers in [0, {high}]"
+    if array.shape != tuple(shape) or array.dtype.kind not in ("fiu" if high is None else "iu"):
+        raise ValueError(f"{what} has shape {array.shape} and dtype {array.dtype}; expected {wanted} of shape {shape}")
+    if high is None and not np.isfinite(array).all():
+        raise ValueError(f"{what} contains NaN or inf")
+    if high is not None and array.size and (array.min() < 0 or array.max() > high):
+        raise ValueError(f"{what} must lie in [0, {high}], got {array.tolist()}")
+    return array.astype(np.float64 if high is None else np.int64)
 
 
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")

@@ -19,14 +19,8 @@ import mujoco
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from cleandpo.envs._mamujoco_partitions import (
-    BODY_CATEGORIES,
-    GLOBAL_CATEGORIES,
-    JOINT_CATEGORIES,
-    SCENARIOS,
-    Scenario,
-)
-from cleandpo.vector import LoopedParallelEnv, check_int, check_state_keys, restore_rng, stack_agent_infos
+from cleandpo.envs._mamujoco_partitions import BODY_CATEGORIES, GLOBAL_CATEGORIES, JOINT_CATEGORIES, SCENARIOS, Scenario
+from cleandpo.vector import LoopedParallelEnv, check_int, check_keys, restore_rng, saved_array, stack_agent_infos
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -322,7 +316,7 @@ class MaMuJoCoEnv(ParallelEnv):
     def _checked_state(self, state: Any) -> Callable[[], None]:
         """Validate a saved state (a ValueError naming the part otherwise) and return what restores it."""
         required = ("scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state")
-        check_state_keys(state, required, "MaMuJoCoEnv")
+        check_keys(state, required, "MaMuJoCoEnv")
         if (saved := (state["scenario"], state["agent_conf"])) != (self.scenario, self.agent_conf):
             raise ValueError(f"the state is of {saved[0]} {saved[1]}; this env is {self.scenario} {self.agent_conf}")
         agents = state["agents"]
@@ -345,13 +339,13 @@ class MaMuJoCoEnv(ParallelEnv):
                 if size:
                     raise ValueError(f"the state lacks MuJoCo's {name!r} component (saved by another MuJoCo version?)")
                 continue
-            arrays[bit] = _finite_array(state["mujoco"][name], (size,), f"MuJoCo state component {name!r}")
+            arrays[bit] = saved_array(state["mujoco"][name], f"MuJoCo state component {name!r}", (size,))
         poses = {
-            name: _finite_array(state["kinematics"].get(name), getattr(data, name).shape, f"saved body poses {name!r}")
+            name: saved_array(state["kinematics"].get(name), f"saved body poses {name!r}", getattr(data, name).shape)
             for name in _STEP_READS
         }
         rng = None if state["np_random"] is None else restore_rng(state["np_random"], "the state's np_random")
-        saved_obs = None if state["state"] is None else _finite_array(state["state"], self.state_space.shape, "state")
+        saved_obs = None if state["state"] is None else saved_array(state["state"], "state", self.state_space.shape)
         seed = state.get("np_random_seed")  # Gymnasium's: None (never seeded), -1 (a generator set directly) or a seed
         seed = None if seed is None else check_int("the state's np_random_seed", seed, -1, " (or None)")
 
@@ -472,11 +466,11 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; every copy's state is checked before any copy changes."""
-        check_state_keys(state, ("copies", "obs", "seed_rng"), "BatchedMaMuJoCo")
+        check_keys(state, ("copies", "obs", "seed_rng"), "BatchedMaMuJoCo")
         if not isinstance(state["copies"], list | tuple) or len(state["copies"]) != self.num_envs:
             held = len(state["copies"]) if isinstance(state["copies"], list | tuple) else "no list of"
             raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")
-        obs = _finite_array(state["obs"], self._obs.shape, "the saved observations").astype(np.float32)
+        obs = saved_array(state["obs"], "the saved observations", self._obs.shape).astype(np.float32)
         seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
         restores = [copy._checked_state(saved) for copy, saved in zip(self.envs, state["copies"], strict=True)]
         for restore in restores:
@@ -574,19 +568,6 @@ def _get_mujoco_state(model: mujoco.MjModel, data: mujoco.MjData, bit: int) -> n
     values = np.empty(mujoco.mj_stateSize(model, bit), dtype=np.float64)
     mujoco.mj_getState(model, data, values, bit)
     return values
-
-
-def _finite_array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
-    """`value` as a float64 array of `shape`, or a ValueError naming `what` (wrong shape, not numbers, NaN or inf)."""
-    try:
-        array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{what} must be an array of numbers of shape {shape}, got {type(value).__name__}") from error
-    if array.shape != tuple(shape):
-        raise ValueError(f"{what} has shape {array.shape}; this model needs {tuple(shape)}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{what} contains NaN or inf")
-    return array
 
 
 def _prepare_display(render_mode: str | None) -> None:

@@ -16,7 +16,7 @@ import gymnasium
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_memory, check_state_keys, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_keys, check_memory, restore_rng, saved_array
 
 TASKS = ("simple_spread", "line_control", "circle_control")
 
@@ -47,6 +47,7 @@ _AGENT_SIZE = {"simple_spread": 0.05, "line_control": 0.03, "circle_control": 0.
 _MIN_AGENTS = {"simple_spread": 1, "line_control": 2, "circle_control": 1}
 _DEFAULT_VISION = {"simple_spread": np.inf, "line_control": 1.0, "circle_control": 1.0}
 _RENDER_MODES = (None, "rgb_array", "human")
+_ARRAYS = ("positions", "velocities", "landmarks")  # saved per copy as float64
 
 
 def line_far_landmark(landmark0: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -306,26 +307,16 @@ class MPEEnv(BatchedEnv):
 
     def set_state(self, state: dict) -> None:
         """Restore what `get_state` returned; checked whole before anything changes."""
-        check_state_keys(state, ("positions", "velocities", "landmarks", "t", "rngs"), "MPE")
-        arrays = {}
-        for name in ("positions", "velocities", "landmarks"):
-            value = np.asarray(state[name])
-            expected = getattr(self, name).shape
-            if value.shape != expected or value.dtype.kind != "f" or not np.isfinite(value).all():
-                raise ValueError(
-                    f"saved {name!r} must be finite floats of shape {expected}, got {value.dtype} {value.shape}"
-                )
-            arrays[name] = value.astype(np.float64, copy=True)
-        t = np.asarray(state["t"])
-        if t.shape != (self.num_envs,) or t.dtype.kind not in "iu" or (t < 0).any() or (t > self.episode_length).any():
-            raise ValueError(f"saved 't' must be {self.num_envs} integers in [0, {self.episode_length}], got {t!r}")
+        check_keys(state, ("positions", "velocities", "landmarks", "t", "rngs"), "MPE")
+        arrays = [saved_array(state[name], f"saved {name!r}", getattr(self, name).shape) for name in _ARRAYS]
+        t = saved_array(state["t"], "saved 't'", (self.num_envs,), high=self.episode_length)
         rngs = None
         if state["rngs"] is not None:
             if not isinstance(state["rngs"], list | tuple) or len(state["rngs"]) != self.num_envs:
                 raise ValueError(f"saved 'rngs' must be a list of {self.num_envs} generator states (one per copy)")
             rngs = [restore_rng(saved, f"saved 'rngs'[{i}]") for i, saved in enumerate(state["rngs"])]
-        self.positions, self.velocities, self.landmarks = arrays["positions"], arrays["velocities"], arrays["landmarks"]
-        self.t, self._rngs = t.astype(np.int64), rngs
+        self.positions, self.velocities, self.landmarks = arrays
+        self.t, self._rngs = t, rngs
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def state(self) -> np.ndarray:

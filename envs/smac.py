@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult, check_int, check_state_keys
+from cleandpo.vector import AgentArrays, BatchedEnv, ParallelView, StepResult, check_int, check_keys
 
 BACKENDS = ("auto", "smax", "sc2")
 SMAX_INSTALL = 'pip install "jax>=0.4.25" flax chex jaxtyping && pip install --no-deps jaxmarl==0.2.0'
@@ -443,7 +443,7 @@ class SMAXEnv(SMACEnvBase):
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; a state of another map, batch size or episode limit is refused."""
         settings = ("backend", "map_name", "num_envs", "episode_limit")
-        check_state_keys(state, (*settings, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
+        check_keys(state, (*settings, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
         for name in settings:
             if state.get(name) != getattr(self, name):
                 raise ValueError(

@@ -17,7 +17,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 
-from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_memory, check_state_keys, restore_rng
+from cleandpo.vector import BatchedEnv, ParallelView, check_int, check_keys, check_memory, restore_rng, saved_array
 
 
 @dataclass(frozen=True, eq=False)
@@ -247,18 +247,11 @@ class StochasticGameEnv(BatchedEnv):
 
     def set_state(self, state: dict) -> None:
         """Restore what `get_state` returned; checked whole before anything changes."""
-        check_state_keys(state, ("states", "t", "rng"), "stochastic-game")
-        checked = {}
-        for name, high in (("states", self.game.num_states - 1), ("t", self.game.horizon)):
-            value = np.asarray(state[name])
-            if value.shape != (self.num_envs,) or value.dtype.kind not in "iu":
-                got = f"got {value.dtype} of shape {value.shape}"
-                raise ValueError(f"saved {name!r} must be integers of shape ({self.num_envs},) (one per copy), {got}")
-            if value.size and (value.min() < 0 or value.max() > high):
-                raise ValueError(f"saved {name!r} must lie in [0, {high}], got {value.tolist()}")
-            checked[name] = value.astype(np.int64)
+        check_keys(state, ("states", "t", "rng"), "stochastic-game")
+        states = saved_array(state["states"], "saved 'states'", (self.num_envs,), high=self.game.num_states - 1)
+        t = saved_array(state["t"], "saved 't'", (self.num_envs,), high=self.game.horizon)
         rng = restore_rng(state["rng"], "saved 'rng'")
-        self.states, self.t, self.rng = checked["states"], checked["t"], rng
+        self.states, self.t, self.rng = states, t, rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
     def state(self) -> np.ndarray:
