@@ -120,13 +120,10 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
 
 
 class BatchedEnv(abc.ABC):
-    """`num_envs` copies of one task, stepped together; what `VectorEnv` drives.
-
-    Implementations set `possible_agents`, `num_envs`, `metadata` and either the spaces every agent shares
-    (`_observation_space`, `_action_space`) or the space methods, and implement `_reset` (of the copies in a mask)
-    and `_step` (of every copy, with checked actions; finished copies are reset by `VectorEnv`). Observations are
-    float32. Infos are per-env arrays (a fact about the step, e.g. ``success``) or dicts keyed by agent of them (a
-    fact about the returned observation, e.g. ``action_mask``).
+    """`num_envs` copies of one task, stepped together; what `VectorEnv` drives. Implementations set `possible_agents`,
+    `num_envs`, `metadata` and the spaces (shared `_observation_space`, `_action_space`, or the methods) and implement
+    `_reset` (the copies in a mask) and `_step` (every copy, checked actions). Observations are float32; infos are
+    per-env arrays (about the step, e.g. ``success``) or dicts of them by agent (about the obs, e.g. ``action_mask``).
     """
 
     possible_agents: list[str]
@@ -202,12 +199,9 @@ class ParallelView(ParallelEnv):
         self.agents: list[str] = []
         self.metadata = batched.metadata
         self.render_mode = batched.render_mode
-
-    def observation_space(self, agent: str) -> gymnasium.Space:
-        return self.batched.observation_space(agent)
-
-    def action_space(self, agent: str) -> gymnasium.Space:
-        return self.batched.action_space(agent)
+        # the copy's spaces, drawing and closing are the batch's own methods
+        self.observation_space, self.action_space = batched.observation_space, batched.action_space
+        self.render, self.close = batched.render, batched.close
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.batched.reset(seed=seed)
@@ -241,12 +235,6 @@ class ParallelView(ParallelEnv):
         if not hasattr(self.batched, "state"):
             raise AttributeError(f"{type(self.batched).__name__} has no global state")
         return self.batched.state()[0]
-
-    def render(self):
-        return self.batched.render()
-
-    def close(self):
-        self.batched.close()
 
 
 def stack_agent_infos(

@@ -1,8 +1,5 @@
-"""Headless rendering for envs/mpe.py: filled circles rasterised straight onto a numpy canvas.
-
-No window system or drawing library is needed for "rgb_array" (training machines and video capture); matplotlib is
-imported only for render_mode="human".
-"""
+"""Headless rendering for envs/mpe.py: filled circles rasterised straight onto a numpy canvas, so "rgb_array" needs
+no window system or drawing library (training machines, video capture); matplotlib is imported for "human" only."""
 
 from __future__ import annotations
 
@@ -11,7 +8,6 @@ import numpy as np
 FRAME_SIZE = 500  # pixels, square
 MIN_HALF_WIDTH = 1.25  # world units shown either side of the centre: the [-1, 1] arena with a margin
 
-WHITE = np.array([255, 255, 255], dtype=np.uint8)
 ARENA_EDGE = np.array([215, 215, 215], dtype=np.uint8)
 AGENT = np.array([89, 89, 217], dtype=np.uint8)  # MPE's agent colour (0.35, 0.35, 0.85)
 OUTLINE = np.array([0, 0, 0], dtype=np.uint8)
@@ -26,15 +22,12 @@ def draw_frame(
     targets: np.ndarray | None = None,
     landmark_size: float = 0.02,
 ) -> np.ndarray:
-    """One copy's scene as an (H, W, 3) uint8 image: agents (blue), landmarks (grey), target points (pink).
-
-    The view is fixed on the arena and zooms out only when something leaves it, so consecutive frames compare.
-    """
+    """One copy's scene as an (H, W, 3) uint8 image: agents (blue), landmarks (grey), target points (pink); the view
+    is fixed on the arena and zooms out only when something leaves it, so consecutive frames compare."""
     entities = [positions, landmarks] + ([targets] if targets is not None else [])
     half_width = max(MIN_HALF_WIDTH, 1.05 * float(np.max(np.abs(np.concatenate(entities)))))
     scale = FRAME_SIZE / (2 * half_width)  # pixels per world unit
-    canvas = np.empty((FRAME_SIZE, FRAME_SIZE, 3), dtype=np.uint8)
-    canvas[:] = WHITE
+    canvas = np.full((FRAME_SIZE, FRAME_SIZE, 3), 255, dtype=np.uint8)  # white
 
     def to_pixels(point: np.ndarray) -> tuple[float, float]:
         # image rows grow downwards, world y upwards
@@ -52,17 +45,10 @@ def draw_frame(
     return canvas
 
 
-def _draw_disc(
-    canvas: np.ndarray,
-    centre: tuple[float, float],
-    radius: float,
-    colour: np.ndarray,
-    outline: np.ndarray | None = None,
-) -> None:
-    cx, cy = centre
-    height, width = canvas.shape[:2]
-    x0, x1 = max(int(np.floor(cx - radius)), 0), min(int(np.ceil(cx + radius)) + 1, width)
-    y0, y1 = max(int(np.floor(cy - radius)), 0), min(int(np.ceil(cy + radius)) + 1, height)
+def _draw_disc(canvas: np.ndarray, centre: tuple[float, float], radius: float, colour, outline=None) -> None:
+    (cx, cy), size = centre, len(canvas)  # the canvas is square
+    x0, x1 = max(int(np.floor(cx - radius)), 0), min(int(np.ceil(cx + radius)) + 1, size)
+    y0, y1 = max(int(np.floor(cy - radius)), 0), min(int(np.ceil(cy + radius)) + 1, size)
     if x0 >= x1 or y0 >= y1:
         return
     yy, xx = np.ogrid[y0:y1, x0:x1]
@@ -74,15 +60,9 @@ def _draw_disc(
 
 
 def _draw_box(canvas: np.ndarray, top_left: tuple[float, float], bottom_right: tuple[float, float], colour) -> None:
-    height, width = canvas.shape[:2]
-    x0, y0 = (int(round(v)) for v in top_left)
-    x1, y1 = (int(round(v)) for v in bottom_right)
-    x0, x1 = np.clip([x0, x1], 0, width - 1)
-    y0, y1 = np.clip([y0, y1], 0, height - 1)
-    canvas[y0, x0 : x1 + 1] = colour
-    canvas[y1, x0 : x1 + 1] = colour
-    canvas[y0 : y1 + 1, x0] = colour
-    canvas[y0 : y1 + 1, x1] = colour
+    (x0, y0), (x1, y1) = (np.clip(np.round(c).astype(int), 0, len(canvas) - 1) for c in (top_left, bottom_right))
+    canvas[[y0, y1], x0 : x1 + 1] = colour
+    canvas[y0 : y1 + 1, [x0, x1]] = colour
 
 
 def check_human_display() -> None:

@@ -89,11 +89,8 @@ class MaMuJoCoEnv(ParallelEnv):
         self.agent_obsk = int(agent_obsk)
         self.observation_mode = observation_mode
         self.local_categories = _check_local_categories(local_categories, scenario, spec, self.agent_obsk)
-        self.global_categories = (
-            list(GLOBAL_CATEGORIES)
-            if global_categories is None
-            else _check_categories("global_categories", global_categories, GLOBAL_CATEGORIES)
-        )
+        chosen = GLOBAL_CATEGORIES if global_categories is None else global_categories
+        self.global_categories = _check_categories("global_categories", chosen, GLOBAL_CATEGORIES)
 
         limit = gym_kwargs.get("max_episode_steps")
         if limit is not None and (type(limit) is bool or not isinstance(limit, int | np.integer) or -1 != limit < 1):
@@ -114,7 +111,8 @@ class MaMuJoCoEnv(ParallelEnv):
         self.agent_joints = dict(zip(self.possible_agents, partition, strict=True))
         joint_info = {joint: _joint_addresses(model, joint, scenario) for joint in spec.joints}
 
-        act_ids = [joint_info[joint][0] for joints in partition for joint in joints]
+        agent_ids = {agent: [joint_info[joint][0] for joint in joints] for agent, joints in self.agent_joints.items()}
+        act_ids = [i for ids in agent_ids.values() for i in ids]
         if sorted(act_ids) != list(range(model.nu)):
             raise ValueError(f"{scenario} {agent_conf} must drive each of the model's {model.nu} actuators once")
         # Local actions are concatenated in agent order; this gathers them into actuator order (None: the same).
@@ -122,10 +120,9 @@ class MaMuJoCoEnv(ParallelEnv):
         self._to_actuator = None if (order == np.arange(model.nu)).all() else order
         low, high = self.gym_env.action_space.low, self.gym_env.action_space.high
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
-        self._action_spaces: dict[str, gymnasium.spaces.Box] = {}
-        for agent, joints in self.agent_joints.items():
-            ids = [joint_info[joint][0] for joint in joints]
-            self._action_spaces[agent] = gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32)
+        self._action_spaces = {
+            agent: gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32) for agent, ids in agent_ids.items()
+        }
         self._agent_set = set(self.possible_agents)
         self._action_checks = [(agent, space.shape) for agent, space in self._action_spaces.items()]
 

@@ -180,15 +180,11 @@ class MPEEnv(BatchedEnv):
 
             check_human_display()
 
-    def _reseed(self, seed: int | None) -> None:
-        # One stream per copy, spawned from one seed: copy i's episodes do not depend on num_envs, so copy 0 of a
-        # batch replays the single-copy parallel_env with the same seed.
-        children = np.random.SeedSequence(seed).spawn(self.num_envs)
-        self._rngs = [np.random.default_rng(child) for child in children]
-
     def _reset(self, env_mask: np.ndarray, seed: int | None):
         if seed is not None or self._rngs is None:
-            self._reseed(seed)
+            # one stream per copy, spawned from one seed: copy i's episodes do not depend on num_envs, so copy 0 of a
+            # batch replays the single-copy parallel_env with the same seed
+            self._rngs = [np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(self.num_envs)]
         copies = np.flatnonzero(env_mask)
         n, num_landmarks = self.num_agents, self.num_landmarks
         num_draws = 2 * n + 2 * num_landmarks + 1
