@@ -228,6 +228,11 @@ class ParallelView(ParallelEnv):
         self.agents = [a for a in agents if not (out[2][a] or out[3][a])]
         return out
 
+    def __getattr__(self, name: str) -> Any:  # anything else is the batch's, e.g. state_space or SMAC's backend
+        if name == "batched":  # not set yet (a copy or unpickling in progress): no endless recursion
+            raise AttributeError(name)
+        return getattr(self.batched, name)
+
     def _agent_infos(self, infos: dict[str, Any]) -> dict[str, dict[str, Any]]:
         return {a: {key: (v[a] if isinstance(v, dict) else v)[0] for key, v in infos.items()} for a in self.agents}
 

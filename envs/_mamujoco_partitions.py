@@ -154,13 +154,7 @@ HUMANOID = Scenario(
     **_FREE_ROOT,
 )
 
-SCENARIOS: dict[str, Scenario] = {
-    "HalfCheetah": HALF_CHEETAH,
-    "Hopper": HOPPER,
-    "Walker2d": WALKER2D,
-    "Ant": ANT,
-    "Humanoid": HUMANOID,
-}
+SCENARIOS = {"HalfCheetah": HALF_CHEETAH, "Hopper": HOPPER, "Walker2d": WALKER2D, "Ant": ANT, "Humanoid": HUMANOID}
 
 JOINT_CATEGORIES = ("qpos", "qvel", "qfrc_actuator")
 """Local categories read per joint (qfrc_actuator at the joint's dof)."""

@@ -292,12 +292,14 @@ class MaMuJoCoEnv(ParallelEnv):
         the body poses a v5 step reads (`_STEP_READS`), the step count, the v5 generator, the live agents, the state."""
         unwrapped = self.gym_env
         rng = unwrapped._np_random  # the private field: the public property would create a generator if none exists
+        components = {}
+        for name, bit in _mujoco_components():
+            components[name] = np.empty(mujoco.mj_stateSize(unwrapped.model, bit))
+            mujoco.mj_getState(unwrapped.model, unwrapped.data, components[name], bit)
         return {
             "scenario": self.scenario,
             "agent_conf": self.agent_conf,
-            "mujoco": {
-                name: _get_mujoco_state(unwrapped.model, unwrapped.data, bit) for name, bit in _mujoco_components()
-            },
+            "mujoco": components,
             "kinematics": {name: getattr(unwrapped.data, name).copy() for name in _STEP_READS},
             "elapsed_steps": self.elapsed_steps,
             "np_random": None if rng is None else rng.bit_generator.state,
@@ -559,12 +561,6 @@ def _mujoco_components() -> list[tuple[str, int]]:
         if bit and bit & (bit - 1) == 0 and bit & integration:  # one bit: an elementary component
             components.append((name[len("mjSTATE_") :].lower(), bit))
     return sorted(components, key=lambda component: component[1])
-
-
-def _get_mujoco_state(model: mujoco.MjModel, data: mujoco.MjData, bit: int) -> np.ndarray:
-    values = np.empty(mujoco.mj_stateSize(model, bit), dtype=np.float64)
-    mujoco.mj_getState(model, data, values, bit)
-    return values
 
 
 def _prepare_display(render_mode: str | None) -> None:

@@ -93,21 +93,16 @@ def _check_sc2_map(map_name: str, error: type[Exception]) -> None:
             pass
     if registry is not None and map_name not in registry:
         raise ValueError(f"SMAC has no map {map_name!r}; valid SMAC maps: {sorted(registry)}")
-    problems = sc2_problems(map_name)
-    if problems:
-        raise error(_sc2_help(problems))
-
-
-def _sc2_help(problems: list[str]) -> str:
-    lines = "\n".join(f"  - {p}" for p in problems)
-    return (
-        f"the sc2 backend (real StarCraft II through oxwhirl/smac) cannot run here:\n{lines}\n"
-        f"To install it: (1) {SMAC_INSTALL}  (SMAC is not on PyPI; the PyPI package named `smac` is an unrelated "
-        f"optimiser); (2) the StarCraft II Linux package {SC2_DOWNLOAD} (the zip password is 'iagreetotheeula', "
-        f"accepting Blizzard's AI and machine learning licence) unzipped to ~/StarCraftII or to $SC2PATH; "
-        f"(3) the SMAC maps {SMAC_MAPS_DOWNLOAD} unzipped into $SC2PATH/Maps. Without StarCraft II, use "
-        f"backend='smax' (JaxMARL's SMAX; its results are not comparable to SC2's). See docs/envs/smac.md."
-    )
+    if problems := sc2_problems(map_name):
+        lines = "\n".join(f"  - {p}" for p in problems)
+        raise error(
+            f"the sc2 backend (real StarCraft II through oxwhirl/smac) cannot run here:\n{lines}\n"
+            f"To install it: (1) {SMAC_INSTALL}  (SMAC is not on PyPI; the PyPI package named `smac` is an unrelated "
+            f"optimiser); (2) the StarCraft II Linux package {SC2_DOWNLOAD} (the zip password is 'iagreetotheeula', "
+            f"accepting Blizzard's AI and machine learning licence) unzipped to ~/StarCraftII or to $SC2PATH; "
+            f"(3) the SMAC maps {SMAC_MAPS_DOWNLOAD} unzipped into $SC2PATH/Maps. Without StarCraft II, use "
+            f"backend='smax' (JaxMARL's SMAX; its results are not comparable to SC2's). See docs/envs/smac.md."
+        )
 
 
 def _check_backend_kwargs(backend_kwargs: dict[str, Any], valid: set[str], managed: dict[str, str], what: str) -> None:
@@ -459,14 +454,11 @@ class SMAXEnv(SMACEnvBase):
             for name, (_, leaf) in zip(names, leaves, strict=True)
         ]
         keys = _same_layout(state["keys"], self._keys, "PRNG key array")
-        arrays = {name: getattr(self, attr) for name, attr in _SAVED_ARRAYS.items()}
-        for name, current in arrays.items():
-            if np.shape(state[name]) != current.shape:
-                raise ValueError(f"the saved {name} has shape {np.shape(state[name])}, expected {current.shape}")
+        arrays = {attr: _same_layout(state[name], getattr(self, attr), name) for name, attr in _SAVED_ARRAYS.items()}
         self._states = self._jax.tree_util.tree_unflatten(treedef, [self._jnp.asarray(value) for value in layout])
         self._keys = self._jnp.asarray(keys)
-        for name, current in arrays.items():
-            current[...] = state[name]
+        for attr, value in arrays.items():
+            getattr(self, attr)[...] = value
         self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
 
 
@@ -598,43 +590,29 @@ class SC2Env(SMACEnvBase):
             env.close()
 
 
-class SMACParallelEnv(ParallelView):
-    """The PettingZoo ParallelEnv of one copy (the same code as the batched env), with `backend` and `state_space`."""
-
-    @property
-    def backend(self) -> str:
-        return self.batched.backend
-
-    @property
-    def state_space(self) -> gymnasium.Space:
-        return self.batched.state_space
+SMACParallelEnv = ParallelView  # one copy; `backend`, `state_space` and the rest are the batch's
 
 
 def choose_backend(backend: str, map_name: str) -> str:
     """Resolve ``"auto"`` (sc2 when a real install is found, else smax) and print which backend was taken."""
+    if not isinstance(map_name, str):
+        raise ValueError(f"map_name must be a string, got {map_name!r}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
     if backend != "auto":
         return backend
-    problems = sc2_problems(map_name)
-    if not problems:
-        print(
-            f"[cleandpo.envs.smac] backend='sc2' for {map_name!r}: StarCraft II found at {sc2_path()}", file=sys.stderr
-        )
-        return "sc2"
-    print(
-        f"[cleandpo.envs.smac] backend='smax' for {map_name!r} (JaxMARL SMAX on JAX; results are not comparable to "
-        f"StarCraft II's): the sc2 backend is unavailable because {problems[0]}",
-        file=sys.stderr,
-    )
-    return "smax"
+    if problems := sc2_problems(map_name):
+        chosen, why = "smax", " (JaxMARL SMAX on JAX; results are not comparable to StarCraft II's): the sc2 backend"
+        why += f" is unavailable because {problems[0]}"
+    else:
+        chosen, why = "sc2", f": StarCraft II found at {sc2_path()}"
+    print(f"[cleandpo.envs.smac] backend={chosen!r} for {map_name!r}{why}", file=sys.stderr)
+    return chosen
 
 
 def check_map(map_name: str, backend: str = "auto") -> str:
     """The backend that will run `map_name` here (``"auto"`` resolved), or a ValueError naming the map and the valid
     maps or what the sc2 install lacks, before any environment is built (scripts call it from their argument checks)."""
-    if not isinstance(map_name, str):
-        raise ValueError(f"map_name must be a string, got {map_name!r}")
     chosen = choose_backend(backend, map_name)
     if chosen == "smax":
         _check_smax_map(map_name)
@@ -654,14 +632,12 @@ def batched_env(
 ) -> SMAXEnv | SC2Env:
     """`num_envs` copies of a SMAC-style map on the chosen backend; `episode_limit` defaults to the backend's (SMAX
     100, SMAC per map); `backend_kwargs` go to HeuristicEnemySMAX (e.g. ``enemy_shoots``) or StarCraft2Env."""
-    if not isinstance(map_name, str):
-        raise ValueError(f"map_name must be a string, got {map_name!r}")
     cls = SMAXEnv if choose_backend(backend, map_name) == "smax" else SC2Env
     return cls(map_name, num_envs, seed, episode_limit, check_action_mask, **backend_kwargs)
 
 
-def parallel_env(map_name: str = "3s5z", backend: str = "auto", **kwargs: Any) -> SMACParallelEnv:
+def parallel_env(map_name: str = "3s5z", backend: str = "auto", **kwargs: Any) -> ParallelView:
     """The PettingZoo ParallelEnv of one copy; takes the keyword arguments of `batched_env` but `num_envs`."""
     if "num_envs" in kwargs:
         raise ValueError("parallel_env is one copy; use batched_env(num_envs=...) for several")
-    return SMACParallelEnv(batched_env(map_name, num_envs=1, backend=backend, **kwargs))
+    return ParallelView(batched_env(map_name, num_envs=1, backend=backend, **kwargs))
