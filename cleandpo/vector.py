@@ -84,19 +84,24 @@ def restore_rng(state: Any, what: str) -> np.random.Generator:
     return rng
 
 
-def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], num_envs: int) -> AgentArrays:
-    """The actions as arrays, checked (never coerced) against each agent's single-copy space: a ValueError names
-    the agent and what was expected for a wrong shape or dtype, an out-of-range discrete or non-finite action."""
-    missing = sorted(set(spaces) - set(actions))
-    extra = sorted(set(actions) - set(spaces))
-    if missing or extra:
+def check_actions(actions: Any, spaces: dict[str, gymnasium.Space], num_envs: int | None) -> AgentArrays:
+    """The actions as arrays, checked (never coerced) against each agent's single-copy space behind a leading copy axis
+    of `num_envs` (None: one copy, no axis): a ValueError names the agent and what was expected for a wrong shape or
+    dtype, an out-of-range discrete or non-finite action."""
+    if not isinstance(actions, dict):
+        raise ValueError(f"actions must be a dict with one entry per agent {sorted(spaces)}, got {type(actions)}")
+    if actions.keys() != spaces.keys():
+        missing, extra = sorted(spaces.keys() - actions.keys()), sorted(actions.keys() - spaces.keys())
         raise ValueError(f"actions must have one entry per agent {sorted(spaces)}; missing {missing}, unknown {extra}")
+    batch = () if num_envs is None else (num_envs,)
     checked = {}
     for agent, space in spaces.items():
-        action = np.asarray(actions[agent])
+        action = actions[agent]
+        if type(action) is not np.ndarray:
+            action = np.asarray(action)
         if isinstance(space, gymnasium.spaces.Discrete):
-            if action.shape != (num_envs,):
-                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected ({num_envs},) integers")
+            if action.shape != batch:
+                raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {batch} integers")
             if action.dtype.kind not in "iu":  # numpy's integer kinds (bool is not one)
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected integers in [0, {space.n})")
             bad = (action < space.start) | (action >= space.start + space.n)
@@ -104,12 +109,11 @@ def check_actions(actions: dict[str, Any], spaces: dict[str, gymnasium.Space], n
                 low, high = space.start, space.start + space.n - 1
                 raise ValueError(f"action {action[bad][0]} of {agent!r} is outside its action space [{low}, {high}]")
         elif isinstance(space, gymnasium.spaces.Box):
-            expected = (num_envs, *space.shape)
-            if action.shape != expected:
+            if action.shape != (expected := batch + space.shape):
                 raise ValueError(f"action of {agent!r} has shape {action.shape}; expected {expected}")
             if action.dtype.kind != "f":
                 raise ValueError(f"action of {agent!r} has dtype {action.dtype}; expected floating point")
-            flat = action.reshape(-1)
+            flat = action if action.ndim == 1 else action.reshape(-1)
             # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
             if not math.isfinite(flat.dot(flat)) and not np.isfinite(action).all():
                 raise ValueError(f"action of {agent!r} contains NaN or inf: {action}")

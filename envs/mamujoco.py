@@ -8,7 +8,6 @@ The paper's tasks and every partition of Gymnasium-Robotics' ``mamujoco_v1``. Ea
 from __future__ import annotations
 
 import functools
-import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -19,8 +18,9 @@ import mujoco
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from cleandpo import vector
 from cleandpo.envs._mamujoco_partitions import BODY_CATEGORIES, GLOBAL_CATEGORIES, JOINT_CATEGORIES, SCENARIOS, Scenario
-from cleandpo.vector import LoopedParallelEnv, check_int, check_keys, restore_rng, saved_array, stack_agent_infos
+from cleandpo.vector import LoopedParallelEnv, check_int, saved_array
 
 OBSERVATION_MODES = ("obsk", "full_state")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -123,8 +123,6 @@ class MaMuJoCoEnv(ParallelEnv):
         self._action_spaces = {
             agent: gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32) for agent, ids in agent_ids.items()
         }
-        self._agent_set = set(self.possible_agents)
-        self._action_checks = [(agent, space.shape) for agent, space in self._action_spaces.items()]
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
@@ -242,26 +240,10 @@ class MaMuJoCoEnv(ParallelEnv):
         return state, float(reward), terminated, truncated, info
 
     def global_action(self, actions: dict[str, Any]) -> np.ndarray:
-        """The v5 action (float64, actuator order, clipped) of the agents' local actions; a ValueError for missing
-        or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries."""
-        if not isinstance(actions, dict) or actions.keys() != self._agent_set:
-            given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
-            raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
-        parts = []
-        for agent, shape in self._action_checks:
-            part = actions[agent]
-            if type(part) is not np.ndarray:
-                part = np.asarray(part)
-            if part.shape != shape:
-                raise ValueError(f"action of {agent!r} has shape {part.shape}; expected {shape}")
-            if part.dtype.kind != "f":
-                raise ValueError(f"action of {agent!r} has dtype {part.dtype}; expected floating point")
-            parts.append(part)
-        flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
-        # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
-        if not math.isfinite(flat.dot(flat)) and not np.isfinite(flat).all():
-            bad = next(a for a, part in zip(self.possible_agents, parts, strict=True) if not np.isfinite(part).all())
-            raise ValueError(f"action of {bad!r} contains NaN or inf: {actions[bad]}")
+        """The v5 action (float64, actuator order, clipped) of the agents' local actions, checked by `check_actions`
+        (a ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries)."""
+        checked = vector.check_actions(actions, self._action_spaces, None)
+        flat = np.concatenate([checked[agent] for agent in self.possible_agents], dtype=np.float64)
         if self._to_actuator is not None:
             flat = flat[self._to_actuator]
         return flat.clip(self._low, self._high, out=flat)  # flat is a fresh array here, so it is clipped in place
@@ -315,7 +297,7 @@ class MaMuJoCoEnv(ParallelEnv):
     def _checked_state(self, state: Any) -> Callable[[], None]:
         """Validate a saved state (a ValueError naming the part otherwise) and return what restores it."""
         required = ("scenario", "agent_conf", "mujoco", "kinematics", "elapsed_steps", "np_random", "agents", "state")
-        check_keys(state, required, "MaMuJoCoEnv")
+        vector.check_keys(state, required, "MaMuJoCoEnv")
         if (saved := (state["scenario"], state["agent_conf"])) != (self.scenario, self.agent_conf):
             raise ValueError(f"the state is of {saved[0]} {saved[1]}; this env is {self.scenario} {self.agent_conf}")
         agents = state["agents"]
@@ -343,7 +325,7 @@ class MaMuJoCoEnv(ParallelEnv):
             name: saved_array(state["kinematics"].get(name), f"saved body poses {name!r}", getattr(data, name).shape)
             for name in _STEP_READS
         }
-        rng = None if state["np_random"] is None else restore_rng(state["np_random"], "the state's np_random")
+        rng = None if state["np_random"] is None else vector.restore_rng(state["np_random"], "the state's np_random")
         saved_obs = None if state["state"] is None else saved_array(state["state"], "state", self.state_space.shape)
         seed = state.get("np_random_seed")  # Gymnasium's: None (never seeded), -1 (a generator set directly) or a seed
         seed = None if seed is None else check_int("the state's np_random_seed", seed, -1, " (or None)")
@@ -409,7 +391,7 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
             obs[i] = self._observation_row(self.envs[i], state)
             infos_per_env[i] = {self.possible_agents[0]: info}
         self._obs = obs
-        return self._split(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
+        return self._split(), vector.stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
 
     def _step(self, actions: dict[str, np.ndarray]):
         action = np.concatenate([actions[agent] for agent in self.possible_agents], axis=1, dtype=np.float64)
@@ -444,7 +426,7 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
         if any(info.keys() != keys for info in infos):
             everywhere = np.ones(self.num_envs, dtype=bool)
             per_agent = [{self.possible_agents[0]: info} for info in infos]
-            return stack_agent_infos(per_agent, everywhere, self.possible_agents, self.action_space)
+            return vector.stack_agent_infos(per_agent, everywhere, self.possible_agents, self.action_space)
         return {
             key: np.array([info[key] for info in infos])
             for key, value in infos[0].items()
@@ -465,12 +447,12 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; every copy's state is checked before any copy changes."""
-        check_keys(state, ("copies", "obs", "seed_rng"), "BatchedMaMuJoCo")
+        vector.check_keys(state, ("copies", "obs", "seed_rng"), "BatchedMaMuJoCo")
         if not isinstance(state["copies"], list | tuple) or len(state["copies"]) != self.num_envs:
             held = len(state["copies"]) if isinstance(state["copies"], list | tuple) else "no list of"
             raise ValueError(f"saved state holds {held} copies; this env has {self.num_envs}")
         obs = saved_array(state["obs"], "the saved observations", self._obs.shape).astype(np.float32)
-        seed_rng = restore_rng(state["seed_rng"], "the saved seed_rng")
+        seed_rng = vector.restore_rng(state["seed_rng"], "the saved seed_rng")
         restores = [copy._checked_state(saved) for copy, saved in zip(self.envs, state["copies"], strict=True)]
         for restore in restores:
             restore()
