@@ -26,6 +26,8 @@ import numpy as np
 from cleandpo import results
 
 Curves = dict[str, dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]]  # task -> algo -> seed -> (steps, values)
+Scores = dict[str, dict[str, np.ndarray]]  # task -> algo -> every seed's final score
+References = dict[str, tuple[float, float]]  # task -> (low, high): scores normalised to (score - low) / (high - low)
 
 
 def run_files(root: Path) -> dict[tuple[str, str, int], Path]:
@@ -102,7 +104,7 @@ def on_grid(runs: dict[int, tuple[np.ndarray, np.ndarray]], points: int = 100) -
     return grid, np.stack([np.interp(grid, steps, values) for steps, values in runs.values()])
 
 
-def final_scores(curves: Curves, final_fraction: float = 0.1) -> dict[str, dict[str, np.ndarray]]:
+def final_scores(curves: Curves, final_fraction: float = 0.1) -> Scores:
     """Per task and algorithm, each seed's mean over the last `final_fraction` of its logged points."""
 
     def final(values: np.ndarray) -> float:
@@ -114,9 +116,9 @@ def final_scores(curves: Curves, final_fraction: float = 0.1) -> dict[str, dict[
     }
 
 
-def normalised(scores: dict[str, dict[str, np.ndarray]], references: dict[str, tuple[float, float]] | None) -> dict:
+def normalised(scores: Scores, references: References | None) -> dict:
     """Scores mapped to (score - low) / (high - low) per task where a reference is given."""
-    out: dict[str, dict[str, np.ndarray]] = {}
+    out: Scores = {}
     for task, algos in scores.items():
         low, high = (references or {}).get(task, (0.0, 1.0))
         out[task] = {algo: (values - low) / (high - low) for algo, values in algos.items()}
@@ -124,18 +126,13 @@ def normalised(scores: dict[str, dict[str, np.ndarray]], references: dict[str, t
 
 
 def aggregate_table(
-    scores: dict[str, dict[str, np.ndarray]],
-    references: dict[str, tuple[float, float]] | None = None,
-    reps: int = 10_000,
-    overall: bool = False,
+    scores: Scores, references: References | None = None, reps: int = 10_000, overall: bool = False
 ) -> list[dict]:
     """Rows of task, algo, seeds, mean and IQM with 95% stratified-bootstrap intervals (rliable), normalised where a
     reference is given; `overall` adds a row per algorithm over every task (the same seed count on each) and seed."""
     scores = normalised(scores, references)
-    rows = []
-    for task in sorted(scores):
-        for algo in sorted(scores[task]):
-            rows.append(table_row(task, algo, scores[task][algo][:, None], reps))
+    pairs = [(task, algo) for task in sorted(scores) for algo in sorted(scores[task])]
+    rows = [table_row(task, algo, scores[task][algo][:, None], reps) for task, algo in pairs]
     if overall and len(scores) > 1:
         for algo in sorted({algo for algos in scores.values() for algo in algos}):
             per_task = {task: algos[algo] for task, algos in scores.items() if algo in algos}
@@ -159,7 +156,7 @@ def table_row(task: str, algo: str, matrix: np.ndarray, reps: int) -> dict:
     return row
 
 
-def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, reps: int = 10_000) -> list[dict]:
+def improvement_rows(scores: Scores, x: str, y: str, reps: int = 10_000) -> list[dict]:
     """P(X's final score > Y's) per task where both ran, and over those tasks together, with 95% intervals: rliable's
     probability of improvement (Mann-Whitney per task, averaged), resampling each algorithm's seeds per task."""
 
@@ -187,13 +184,11 @@ def improvement_rows(scores: dict[str, dict[str, np.ndarray]], x: str, y: str, r
 
 
 def markdown_table(rows: list[dict], improvements: list[dict] | None = None) -> str:
+    def cell(row: dict, name: str) -> str:
+        return f"{row[name]:.3f} [{row[name + '_ci'][0]:.3f}, {row[name + '_ci'][1]:.3f}]"
+
     lines = ["| task | algorithm | seeds | mean [95% CI] | IQM [95% CI] |", "|-|-|-|-|-|"]
-    for row in rows:
-        lines.append(
-            f"| {row['task']} | {row['algo']} | {row['seeds']} | {row['mean']:.3f} "
-            f"[{row['mean_ci'][0]:.3f}, {row['mean_ci'][1]:.3f}] | {row['iqm']:.3f} "
-            f"[{row['iqm_ci'][0]:.3f}, {row['iqm_ci'][1]:.3f}] |"
-        )
+    lines += [f"| {r['task']} | {r['algo']} | {r['seeds']} | {cell(r, 'mean')} | {cell(r, 'iqm')} |" for r in rows]
     if improvements:
         x, y = improvements[0]["x"], improvements[0]["y"]
         lines += ["", f"| task | P({x} > {y}) [95% CI] |", "|-|-|"]
@@ -247,10 +242,8 @@ def plot(
         level = hline.get(task) if isinstance(hline, dict) else hline
         if level is not None:
             ax.axhline(level, color="black", linestyle="--", linewidth=1, label=hline_label or None)
-        ax.set_title(task if not title else f"{title}: {task}")
-        ax.set_xlabel("environment steps (joint)")
+        ax.set(title=task if not title else f"{title}: {task}", xlabel="environment steps (joint)", ylabel=metric)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-        ax.set_ylabel(metric)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -276,7 +269,7 @@ def parse_pairs(option: str, entries: list[str], example: str, convert=str) -> d
     return pairs
 
 
-def parse_references(entries: list[str]) -> dict[str, tuple[float, float]]:
+def parse_references(entries: list[str]) -> References:
     def low_high(pair: str) -> tuple[float, float]:
         low, high = (float(x) for x in pair.split(","))
         if low == high:
@@ -345,17 +338,14 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.compare or []:
             if name not in algos:
                 raise ValueError(f"--compare {name!r}: no such algorithm; there: {', '.join(sorted(algos))}")
+        scores = final_scores(curves, args.final_fraction)
+        rows = aggregate_table(scores, references, args.reps, args.aggregate)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     out = args.out or args.root / args.metric.replace("/", "_")
     if not args.no_figure:
         for path in plot(curves, args.metric, out, hline, args.hline_label, args.title):
             print(f"wrote {path}")
-    scores = final_scores(curves, args.final_fraction)
-    try:
-        rows = aggregate_table(scores, references, args.reps, args.aggregate)
-    except ValueError as error:
-        parser.error(str(error))
     improvements = improvement_rows(normalised(scores, references), *args.compare, args.reps) if args.compare else None
     table = markdown_table(rows, improvements)
     table_path = out.parent / f"{out.name}_table.md"  # beside the figure, never over a page of the same name

@@ -1,10 +1,8 @@
 """The vector runner: many copies of a PettingZoo task stepped as one batch of per-agent arrays.
 
 `BatchedEnv` is the interface: natively batched ports (stochastic game, MPE, SMAX; single-copy view `ParallelView`)
-or any PettingZoo `ParallelEnv` copied in `LoopedParallelEnv`. `VectorEnv` adds automatic reset, final observations
-and team episode statistics. Every per-agent quantity is a dict keyed by agent of arrays whose first axis is the copy,
-e.g. ``obs["agent_0"].shape == (num_envs, *obs_shape)``; agents may differ in spaces.
-"""
+or any PettingZoo `ParallelEnv` copied in `LoopedParallelEnv`; `VectorEnv` adds automatic reset, final observations
+and team episode statistics. Per-agent quantities are dicts keyed by agent of arrays whose first axis is the copy."""
 
 from __future__ import annotations
 
@@ -215,12 +213,9 @@ class ParallelView(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
-        for agent, action in actions.items():  # name single-copy shapes here, before the batch axis is added
-            space = self.batched.action_space(agent) if agent in self.possible_agents else None
-            if space is not None and np.shape(action) != space.shape:
-                raise ValueError(f"action of {agent!r} has shape {np.shape(action)}; expected {space.shape}")
-        batched_actions = {agent: np.asarray(action)[None] for agent, action in actions.items()}
-        obs, rewards, terms, truncs, infos = self.batched.step(batched_actions)
+        spaces = {agent: self.batched.action_space(agent) for agent in self.possible_agents}
+        checked = check_actions(actions, spaces, None)  # single-copy shapes named before the batch axis is added
+        obs, rewards, terms, truncs, infos = self.batched.step({agent: a[None] for agent, a in checked.items()})
         agents = self.agents
         out = (
             {a: obs[a][0] for a in agents},
@@ -240,9 +235,7 @@ class ParallelView(ParallelEnv):
     def _agent_infos(self, infos: dict[str, Any]) -> dict[str, dict[str, Any]]:
         return {a: {key: (v[a] if isinstance(v, dict) else v)[0] for key, v in infos.items()} for a in self.agents}
 
-    def state(self) -> np.ndarray:
-        if not hasattr(self.batched, "state"):
-            raise AttributeError(f"{type(self.batched).__name__} has no global state")
+    def state(self) -> np.ndarray:  # an AttributeError where the batch has no global state
         return self.batched.state()[0]
 
 
@@ -292,14 +285,10 @@ class LoopedParallelEnv(BatchedEnv):
         self.possible_agents = list(first.possible_agents)
         self.metadata = first.metadata
         self.render_mode = getattr(first, "render_mode", None)
+        self.observation_space, self.action_space = first.observation_space, first.action_space  # copy 0's
+        self.render = first.render
         self._seed_rng = np.random.default_rng()
         self._last_obs: list[dict[str, np.ndarray]] = [{} for _ in self.envs]
-
-    def observation_space(self, agent: str) -> gymnasium.Space:
-        return self.envs[0].observation_space(agent)
-
-    def action_space(self, agent: str) -> gymnasium.Space:
-        return self.envs[0].action_space(agent)
 
     def _reset(self, env_mask, seed):
         if seed is not None:
@@ -352,22 +341,17 @@ class LoopedParallelEnv(BatchedEnv):
         self._seed_rng = seed_rng
         self._ever_reset = np.ones(self.num_envs, dtype=bool)
 
-    def render(self):
-        return self.envs[0].render()
-
     def close(self):
         for env in self.envs:
             env.close()
 
 
 class VectorEnv:
-    """Automatic reset, final observations and team episode statistics over a `BatchedEnv`.
-
-    `step` returns ``(obs, rewards, terminations, truncations, infos)`` of per-agent ``(num_envs, ...)`` arrays; a
-    copy whose every agent is done is reset at once (Gymnasium's ``AutoresetMode.SAME_STEP``, per agent and for a
-    subset of copies). ``infos`` holds ``"final_obs"`` (per agent, dense: `obs` where not done), ``"done"``,
-    ``"episode_return"`` (the team reward, the mean over agents, summed) and ``"episode_length"`` (valid where
-    ``done``), the env's per-env infos of the step and its per-agent infos describing the returned `obs`.
+    """Automatic reset, final observations and team episode statistics over a `BatchedEnv`: `step` returns per-agent
+    ``(num_envs, ...)`` arrays, and a copy whose every agent is done is reset at once (Gymnasium's ``SAME_STEP``
+    autoreset, per agent and for a subset of copies). ``infos`` holds ``"final_obs"`` (per agent, dense: `obs` where not
+    done), ``"done"``, ``"episode_return"`` (the team reward, the mean over agents, summed) and ``"episode_length"``
+    (valid where ``done``), the env's per-env infos of the step and its per-agent infos describing the returned `obs`.
     """
 
     def __init__(self, batched: BatchedEnv):

@@ -48,12 +48,10 @@ def joints_by_depth(own: Sequence[str], edges: Sequence[Sequence[str]], k: int) 
 
 
 class MaMuJoCoEnv(ParallelEnv):
-    """PettingZoo ParallelEnv over ``gymnasium.make(f"{scenario}-v5", **gym_kwargs)`` with one agent per joint group.
-
-    The arguments are tabled in docs/envs/mamujoco.md. `gym_env` is the bare v5 env; the time limit is kept here in
-    `elapsed_steps` and `max_episode_steps` with TimeLimit's rule. Local actions are clipped to the bounds before the
-    v5 step (so its control cost is the clipped action's; MuJoCo clamps the controls the same way).
-    """
+    """PettingZoo ParallelEnv over ``gymnasium.make(f"{scenario}-v5", **gym_kwargs)`` with one agent per joint group
+    (arguments: docs/envs/mamujoco.md). `gym_env` is the bare v5 env; the time limit is kept here in `elapsed_steps`
+    and `max_episode_steps` with TimeLimit's rule. Local actions are clipped to the bounds before the v5 step (so its
+    control cost is the clipped action's; MuJoCo clamps the controls the same way)."""
 
     metadata = {"name": "mamujoco_v0", "render_modes": list(RENDER_MODES), "is_parallelizable": True}
 
@@ -351,10 +349,8 @@ class MaMuJoCoEnv(ParallelEnv):
 
 class BatchedMaMuJoCo(LoopedParallelEnv):
     """`num_envs` copies stepped in one loop: what `VectorEnv(LoopedParallelEnv([MaMuJoCoEnv...]))` gives, bit for bit
-    (tested), without per-copy, per-agent dicts: actions of all copies joined, ordered and clipped as one array, one
-    `step_global` per copy, observations gathered as one array. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode`,
-    `width` and `height` go to copy 0 only (the copy `render` shows).
-    """
+    (tested), with the actions of all copies joined, ordered and clipped as one array and the observations gathered as
+    one. Keyword arguments are `MaMuJoCoEnv`'s; `render_mode`, `width` and `height` go to copy 0 (the one rendered)."""
 
     def __init__(self, num_envs: int, scenario: str, agent_conf: str, agent_obsk: int = 1, **kwargs: Any):
         num_envs = check_int("num_envs", num_envs, 1)
@@ -398,27 +394,17 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
         if self._to_actuator is not None:
             action = action[:, self._to_actuator]
         action.clip(self._low, self._high, out=action)
-        states = np.empty((self.num_envs, self.state_space.shape[0]))
-        reward = np.empty(self.num_envs, dtype=np.float32)
-        terminated = np.empty(self.num_envs, dtype=bool)
-        truncated = np.empty(self.num_envs, dtype=bool)
-        infos = []
-        for i, copy in enumerate(self.envs):
-            states[i], reward[i], terminated[i], truncated[i], info = copy.step_global(action[i])
-            infos.append(info)
+        steps = [copy.step_global(row) for copy, row in zip(self.envs, action, strict=True)]
+        states, reward, terminated, truncated, infos = zip(*steps, strict=True)
         if self._gather is not None:  # every observation indexes the v5 observation: one gather for all copies
-            self._obs = states[:, self._gather].astype(np.float32)
+            self._obs = np.array(states)[:, self._gather].astype(np.float32)
         else:
             self._obs = np.stack([self._observation_row(copy, copy._state) for copy in self.envs], dtype=np.float32)
-        for shared in (reward, terminated, truncated):
-            shared.flags.writeable = False  # one array serves every agent (they share reward and done)
-        return (
-            self._split(),
-            dict.fromkeys(self.possible_agents, reward),
-            dict.fromkeys(self.possible_agents, terminated),
-            dict.fromkeys(self.possible_agents, truncated),
-            self._stack_infos(infos),
-        )
+        shared = (np.array(reward, np.float32), np.array(terminated), np.array(truncated))
+        for array in shared:
+            array.flags.writeable = False  # one array serves every agent (they share reward and done)
+        rewards, terms, truncs = (dict.fromkeys(self.possible_agents, array) for array in shared)
+        return self._split(), rewards, terms, truncs, self._stack_infos(infos)
 
     def _stack_infos(self, infos: list[dict]) -> dict[str, np.ndarray]:
         """The v5 step infos as per-env arrays, as `stack_agent_infos` makes them (the usual case in one pass)."""
@@ -480,11 +466,8 @@ def _joint_addresses(model: mujoco.MjModel, joint: str, scenario: str) -> tuple[
     joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)
     if joint_id < 0:
         raise ValueError(f"the {scenario} model has no joint {joint!r} (was xml_file changed?)")
-    driving = [
-        a
-        for a in range(model.nu)
-        if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT and model.actuator_trnid[a, 0] == joint_id
-    ]
+    on_joint = model.actuator_trntype == int(mujoco.mjtTrn.mjTRN_JOINT)
+    driving = np.flatnonzero(on_joint & (model.actuator_trnid[:, 0] == joint_id)).tolist()
     if len(driving) != 1:
         raise ValueError(f"joint {joint!r} of {scenario} must be driven by exactly one actuator, found {driving}")
     return driving[0], int(model.jnt_qposadr[joint_id]), int(model.jnt_dofadr[joint_id])

@@ -240,11 +240,8 @@ class MPEEnv(BatchedEnv):
         reward = np.clip(reward, -REWARD_CLIP, REWARD_CLIP).astype(np.float32)
 
         never, truncated = np.zeros(self.num_envs, dtype=bool), self.t >= self.episode_length
-        infos = {
-            "matched_distance": matched,
-            "success": np.all(matched < self.success_threshold, axis=1),
-            "collisions": collisions,
-        }
+        success = np.all(matched < self.success_threshold, axis=1)
+        infos = {"matched_distance": matched, "success": success, "collisions": collisions}
         if self.render_mode == "human":
             self.render()
         rewards, terms, truncs = (dict.fromkeys(self.possible_agents, x) for x in (reward, never, truncated))
@@ -327,13 +324,9 @@ class MPEEnv(BatchedEnv):
             return None
         from ._mpe_render import draw_frame, show_frame
 
-        frame = draw_frame(
-            self.positions[0],
-            self.agent_size,
-            self.landmarks[0],
-            None if self.task == "simple_spread" else self.targets()[0],
-            landmark_size=0.05 if self.task == "simple_spread" else 0.02,
-        )
+        spread = self.task == "simple_spread"  # its landmarks are the targets, drawn larger
+        targets = None if spread else self.targets()[0]
+        frame = draw_frame(self.positions[0], self.agent_size, self.landmarks[0], targets, 0.05 if spread else 0.02)
         if self.render_mode == "rgb_array":
             return frame
         self._figure = show_frame(frame, self._figure, self.metadata["render_fps"])

@@ -2,13 +2,8 @@
 
 Backends: ``"sc2"`` (oxwhirl/smac's `StarCraft2Env` on the real game, one process per copy), ``"smax"`` (JaxMARL's
 SMAX, a JAX re-implementation against a heuristic enemy, all copies in one jitted call; NOT comparable to SC2) and
-``"auto"`` (sc2 where a usable install is found, else smax; it prints which).
-
-The contract (docs/envs/smac.md has it in full): agents ``agent_0 ..`` (the allies), float32 observations, the
-shared team reward, per-agent infos ``action_mask`` (int8), ``alive`` and ``final_alive`` (steps), per-env info
-``battle_won``, ``state()`` for centralised critics; a dead agent stays with exactly one legal action
-(`dead_action`); masked-out actions raise unless ``check_action_mask=False``; the time limit truncates, a decided
-battle terminates; ``get_state``/``set_state`` on smax only (StarCraft II cannot save a running game).
+``"auto"`` (sc2 where a usable install is found, else smax; it prints which). The contract (agents, infos, dead
+agents' one legal action, masks, time limit, saving on smax only) is in docs/envs/smac.md.
 """
 
 from __future__ import annotations
@@ -77,8 +72,7 @@ def sc2_problems(map_name: str | None = None) -> list[str]:
         map_file = root / "Maps" / "SMAC_Maps" / f"{map_name}.SC2Map"
         if not map_file.is_file():
             problems.append(f"the SMAC map file {map_file} is missing (unzip {SMAC_MAPS_DOWNLOAD} into {root}/Maps)")
-    smac_problem = _smac_problem()
-    if smac_problem is not None:
+    if (smac_problem := _smac_problem()) is not None:
         problems.append(smac_problem)
     return problems
 
@@ -132,9 +126,8 @@ class SMACEnvBase(BatchedEnv):
         return check_int("num_envs", num_envs, 1)
 
     def _setup(self, num_envs: int, n_agents: int, n_actions: int, obs_dim: int, state_dim: int) -> None:
-        self.num_envs = num_envs
-        self.n_agents = n_agents
-        self.n_actions = n_actions
+        self.num_envs, self.n_agents, self.n_actions = num_envs, n_agents, n_actions
+        self.obs_dim, self.state_dim = obs_dim, state_dim
         self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
         self._agent_set = set(self.possible_agents)
         # SMAX's and SMAC's observation features are normalised to [-1, 1] (SMAC's own PettingZoo wrapper says so)
@@ -149,14 +142,6 @@ class SMACEnvBase(BatchedEnv):
         self._alive = np.zeros((num_envs, n_agents), dtype=bool)
         # copies with an episode under way; stepping any other copy would advance a finished or empty game
         self._running = np.zeros(num_envs, dtype=bool)
-
-    @property
-    def obs_dim(self) -> int:
-        return self._observation_space.shape[0]
-
-    @property
-    def state_dim(self) -> int:
-        return self.state_space.shape[0]
 
     def observation_space(self, agent: str) -> gymnasium.Space:
         self._check_agent(agent)
@@ -272,12 +257,7 @@ class _SMAXCore:
         )
         self.env = env
         self.names = list(env.agents)  # SMAX's ally names, ally_0 ..
-        self.n_allies = env.num_allies
-        self.n_enemies = env.num_enemies
-        self.n_actions = env.action_spaces[self.names[0]].n
-        self.obs_dim = env.obs_size
-        self.state_dim = env.state_size
-        n = self.n_allies
+        n = env.num_allies
 
         def pack(obs, state):
             avail = env.get_avail_actions(state)
@@ -355,11 +335,9 @@ def _check_smax_map(map_name: str) -> None:
 
 class SMAXEnv(SMACEnvBase):
     """`num_envs` copies of a SMAX map (allies are the agents, enemies play SMAX's heuristic), vmapped and jitted.
-
-    Actions: 0 move north, 1 move east, 2 move south, 3 move west, 4 stop, 5 + j attack enemy j. SMAX has no no-op: a
-    dead agent's only action is stop (4). The reward is SMAX's ally team reward: the fraction of the enemy team's
-    total health removed this step plus ``won_battle_bonus`` (1.0) on a win, so an episode's return is at most 2.
-    """
+    Actions: 0 move north, 1 move east, 2 move south, 3 move west, 4 stop, 5 + j attack enemy j; SMAX has no no-op, so
+    a dead agent's only action is stop (4). The reward is SMAX's ally team reward: the fraction of the enemy team's
+    total health removed this step plus ``won_battle_bonus`` (1.0) on a win, so an episode's return is at most 2."""
 
     backend = "smax"
     dead_action = 4
@@ -385,12 +363,13 @@ class SMAXEnv(SMACEnvBase):
         default_limit = inspect.signature(smax.SMAX.__init__).parameters["max_steps"].default
         self.episode_limit = default_limit if episode_limit is None else check_int("episode_limit", episode_limit, 1)
         self._core = _smax_core(map_name, smax_kwargs)
-        core = self._core
-        self.n_enemies = core.n_enemies
+        core, smax_env = self._core, self._core.env
+        self.n_enemies = smax_env.num_enemies
         self.action_meanings = ["move_north", "move_east", "move_south", "move_west", "stop"] + [
-            f"attack_enemy_{j}" for j in range(core.n_enemies)
+            f"attack_enemy_{j}" for j in range(self.n_enemies)
         ]
-        self._setup(num_envs, core.n_allies, core.n_actions, core.obs_dim, core.state_dim)
+        n_actions = smax_env.action_spaces[core.names[0]].n
+        self._setup(num_envs, smax_env.num_allies, n_actions, smax_env.obs_size, smax_env.state_size)
         self._jnp = jnp
         self._jax = jax
         self._keys = self._seed_keys(np.random.SeedSequence().entropy if seed is None else seed)
@@ -491,12 +470,10 @@ def _copy_seeds(seed: int, num_envs: int) -> list[int]:
 
 
 class SC2Env(SMACEnvBase):
-    """`num_envs` StarCraft II games through oxwhirl/smac's `StarCraft2Env`, stepped one after another.
-
-    Actions (SMAC's): 0 no-op (dead agents only), 1 stop, 2 north, 3 south, 4 east, 5 west, 6 + j attack enemy j
-    (MMM medivacs: heal ally j). `alive` is read off SMAC's mask (only dead agents may no-op). Each copy runs its own
-    game process; a new seed restarts that copy's game, and SC2 itself is only partly deterministic under a seed.
-    """
+    """`num_envs` StarCraft II games through oxwhirl/smac's `StarCraft2Env`, stepped one after another. Actions
+    (SMAC's): 0 no-op (dead agents only), 1 stop, 2 north, 3 south, 4 east, 5 west, 6 + j attack enemy j (MMM medivacs:
+    heal ally j). `alive` is read off SMAC's mask (only dead agents may no-op). Each copy runs its own game process; a
+    new seed restarts that copy's game, and SC2 itself is only partly deterministic under a seed."""
 
     backend = "sc2"
     dead_action = 0
@@ -528,9 +505,7 @@ class SC2Env(SMACEnvBase):
         self.action_meanings = ["no_op", "stop", "move_north", "move_south", "move_east", "move_west"] + [
             f"{target}_{j}" for j in range(int(info["n_actions"]) - 6)
         ]
-        self._setup(
-            num_envs, int(info["n_agents"]), int(info["n_actions"]), int(info["obs_shape"]), int(info["state_shape"])
-        )
+        self._setup(num_envs, *(int(info[key]) for key in ("n_agents", "n_actions", "obs_shape", "state_shape")))
 
     def _launch(self, seed: int | None):
         env = self._make(seed=seed)
@@ -575,14 +550,12 @@ class SC2Env(SMACEnvBase):
         return self._step_result(reward, terminated, truncated, won)
 
     def get_state(self) -> dict[str, Any]:
-        """Not possible: StarCraft II offers no way to save and restore a running game."""
         raise NotImplementedError(
             "the sc2 backend cannot save its state: StarCraft II cannot save a running game (a checkpoint of a sc2 "
             "run keeps the agents; a resumed run starts new episodes)"
         )
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Not possible: see `get_state`."""
         raise NotImplementedError("the sc2 backend cannot restore a state: StarCraft II cannot load a running game")
 
     def close(self) -> None:
