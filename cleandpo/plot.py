@@ -171,8 +171,7 @@ def improvement_rows(scores: Scores, x: str, y: str, reps: int = 10_000) -> list
     rows = []
     groups = [(task, [task]) for task in tasks] + ([("all tasks", tasks)] if len(tasks) > 1 else [])
     for label, group in groups:
-        xs = [scores[task][x] for task in group]
-        ys = [scores[task][y] for task in group]
+        xs, ys = ([scores[task][algo] for task in group] for algo in (x, y))
         if len({len(v) for v in xs}) != 1 or len({len(v) for v in ys}) != 1:
             print(f"--compare: no '{label}' row, the seed counts differ between tasks")
             continue  # rliable needs a (seeds, tasks) matrix per algorithm; the per-task rows still cover it

@@ -152,9 +152,7 @@ class BatchedEnv(abc.ABC):
         """Reset the copies in `env_mask` (all when None; a bool array of shape (num_envs,)); `seed` reseeds the batch.
         Stepping raises until every copy has been reset once (or restored by `set_state`)."""
         seed = check_seed(seed)
-        if env_mask is None:
-            env_mask = np.ones(self.num_envs, dtype=bool)
-        mask = np.asarray(env_mask)
+        mask = np.ones(self.num_envs, dtype=bool) if env_mask is None else np.asarray(env_mask)
         if mask.shape != (self.num_envs,) or mask.dtype != bool:
             raise ValueError(
                 f"env_mask must be a bool array of shape ({self.num_envs},) (one entry per copy), got "

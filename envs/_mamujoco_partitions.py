@@ -2,8 +2,7 @@
 
 Nodes are the actuated hinge joints by their v5 XML names (addresses are looked up in the model by name); hyperedges
 are cliques of joints, as in Gymnasium-Robotics' ``mamujoco_v1``, whose partitions keep its local action order; the
-paper's extra ones (HalfCheetah 3x2, Walker2d 3x2, Ant 8x1, Humanoid 17x1) group actuators in actuator order.
-"""
+paper's extra ones (HalfCheetah 3x2, Walker2d 3x2, Ant 8x1, Humanoid 17x1) group actuators in actuator order."""
 
 from __future__ import annotations
 

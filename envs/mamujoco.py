@@ -2,12 +2,12 @@
 
 The paper's tasks and every partition of Gymnasium-Robotics' ``mamujoco_v1``. Each agent observes the joints up to
 `agent_obsk` hops from its own (obsk), gathered with index arrays built once, or the whole v5 observation
-(``observation_mode="full_state"``); reward and done are the single-agent ones, shared. Docs: docs/envs/mamujoco.md.
-"""
+(``observation_mode="full_state"``); reward and done are the single-agent ones, shared. Docs: docs/envs/mamujoco.md."""
 
 from __future__ import annotations
 
 import functools
+import itertools
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -37,8 +37,7 @@ def joints_by_depth(own: Sequence[str], edges: Sequence[Sequence[str]], k: int) 
     for edge in edges:
         for joint in edge:
             neighbours.setdefault(joint, set()).update(j for j in edge if j != joint)
-    seen = set(own)
-    frontier = set(own)
+    seen, frontier = set(own), set(own)
     levels = [sorted(frontier)]
     for _ in range(k):
         frontier = {n for joint in frontier for n in neighbours.get(joint, ())} - seen
@@ -181,10 +180,8 @@ class MaMuJoCoEnv(ParallelEnv):
         data = self.gym_env.data
         used = {name for name, _ in elements}
         self._source_names = [name for name in _SOURCE_ORDER if name in used]
-        offsets, start = {}, 0
-        for name in self._source_names:
-            offsets[name] = start
-            start += getattr(data, name).size
+        sizes = [getattr(data, name).size for name in self._source_names]
+        offsets = dict(zip(self._source_names, itertools.accumulate(sizes, initial=0), strict=False))  # each start
         bounds = {name: (-bound, bound) for name, bound in spec.clip}
         if "cfrc_ext" in bounds and "contact_force_range" in self._gym_kwargs:
             bounds["cfrc_ext"] = tuple(self._gym_kwargs["contact_force_range"])

@@ -1,10 +1,9 @@
 """The DPO paper's MPE tasks (simple spread, line control, circle control) as one natively batched environment.
 
-The tasks of Agarwal et al. (AAMAS 2020) as the DPO authors trained on them. The state carries a leading env axis, so
-a step of all copies is a few numpy operations; physics is the original MPE's (damped velocity, then action and soft
-contact forces, then position). The shared reward is ``clip(-mean matched distance - collision penalty, -15, 15)``
-under an optimal agent-target matching. Docs: docs/envs/mpe.md.
-"""
+The tasks of Agarwal et al. (AAMAS 2020) as the DPO authors trained on them; the state carries a leading env axis, so
+a step of all copies is a few numpy operations. Physics is the original MPE's (damped velocity, then action and soft
+contact forces, then position); the shared reward is ``clip(-mean matched distance - collision penalty, -15, 15)``
+under an optimal agent-target matching. Docs: docs/envs/mpe.md."""
 
 from __future__ import annotations
 

@@ -191,23 +191,16 @@ class SMACEnvBase(BatchedEnv):
             "battle_won": battle_won,
         }
 
-    def _step_result(
-        self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, won: np.ndarray
-    ) -> StepResult:
-        self._running &= ~(terminated | truncated)
+    def _step_result(self, reward: np.ndarray, term: np.ndarray, trunc: np.ndarray, won: np.ndarray) -> StepResult:
+        self._running &= ~(term | trunc)
         reward = reward.astype(np.float32)
         agents = self.possible_agents
         infos = self._infos(won)
         # `alive` of a finished copy is replaced by its next episode's once VectorEnv resets it; this key is not
         # (resets do not report it), so learners can still tell who survived to the time limit
         infos["final_alive"] = {a: self._alive[:, i].copy() for i, a in enumerate(agents)}
-        return (
-            self._agent_obs(),
-            {a: reward for a in agents},  # the shared team reward
-            {a: terminated.copy() for a in agents},
-            {a: truncated.copy() for a in agents},
-            infos,
-        )
+        terms, truncs = ({a: done.copy() for a in agents} for done in (term, trunc))
+        return self._agent_obs(), dict.fromkeys(agents, reward), terms, truncs, infos  # the shared team reward
 
 
 def _import_smax():
@@ -370,8 +363,7 @@ class SMAXEnv(SMACEnvBase):
         ]
         n_actions = smax_env.action_spaces[core.names[0]].n
         self._setup(num_envs, smax_env.num_allies, n_actions, smax_env.obs_size, smax_env.state_size)
-        self._jnp = jnp
-        self._jax = jax
+        self._jax, self._jnp = jax, jnp
         self._keys = self._seed_keys(np.random.SeedSequence().entropy if seed is None else seed)
         self._states = core.empty_states(self._keys)
         self._limit = jnp.int32(self.episode_limit)
@@ -391,24 +383,17 @@ class SMAXEnv(SMACEnvBase):
         return self._agent_obs(), self._infos(np.zeros(self.num_envs, dtype=bool))
 
     def _step(self, actions: AgentArrays) -> StepResult:
-        joint = self._joint_actions(actions).astype(np.int32)
-        self._keys, self._states, out, reward, terminated, truncated, won = self._core.step(
-            self._keys, self._states, self._jnp.asarray(joint), self._limit
-        )
-        (obs, state, mask, alive), reward, terminated, truncated, won = self._jax.device_get(
-            (out, reward, terminated, truncated, won)
-        )
+        joint = self._jnp.asarray(self._joint_actions(actions).astype(np.int32))
+        self._keys, self._states, *out = self._core.step(self._keys, self._states, joint, self._limit)
+        (obs, state, mask, alive), *reward_terminated_truncated_won = self._jax.device_get(out)
         self._obs[:], self._state[:], self._mask[:], self._alive[:] = obs, state, mask, alive
-        return self._step_result(np.asarray(reward), np.asarray(terminated), np.asarray(truncated), np.asarray(won))
+        return self._step_result(*(np.asarray(x) for x in reward_terminated_truncated_won))
 
     def get_state(self) -> dict[str, Any]:
         """Every copy's SMAX state (with its step counter), PRNG key and last observation, as numpy arrays."""
         leaves = self._jax.tree_util.tree_flatten_with_path(self._states)[0]
         return {
-            "backend": self.backend,
-            "map_name": self.map_name,
-            "num_envs": self.num_envs,
-            "episode_limit": self.episode_limit,
+            **{name: getattr(self, name) for name in _SETTINGS},
             "smax_state": {self._jax.tree_util.keystr(path): np.array(leaf) for path, leaf in leaves},
             "keys": np.array(self._keys),
             **{name: getattr(self, attr).copy() for name, attr in _SAVED_ARRAYS.items()},
@@ -416,9 +401,8 @@ class SMAXEnv(SMACEnvBase):
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what `get_state` returned; a state of another map, batch size or episode limit is refused."""
-        settings = ("backend", "map_name", "num_envs", "episode_limit")
-        check_keys(state, (*settings, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
-        for name in settings:
+        check_keys(state, (*_SETTINGS, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
+        for name in _SETTINGS:
             if state.get(name) != getattr(self, name):
                 raise ValueError(
                     f"the saved SMAX state has {name}={state.get(name)!r}, this env {name}={getattr(self, name)!r}"
@@ -449,6 +433,7 @@ def _same_layout(value: Any, like: Any, what: str) -> np.ndarray:
     return value
 
 
+_SETTINGS = ("backend", "map_name", "num_envs", "episode_limit")  # a saved SMAX state must match them
 _SAVED_ARRAYS = {
     "obs": "_obs",
     "global_state": "_state",

@@ -2,9 +2,8 @@
 
 N agents observe the one-hot state and share the team reward ``reward[s, a_1, ..., a_N]``; the next state is drawn
 from ``transition[s, a_1, ..., a_N]`` (joint actions in C order). Episodes start in state 0 and are truncated after
-`horizon` steps. The tables are known, so the optimum and any product policy's return are computed exactly. The
-default game's 625 MB transition table is cached by `StochasticGame.generate` and shared by every copy.
-"""
+`horizon` steps. The tables are known, so the optimum and any product policy's return are computed exactly; the
+default game's 625 MB transition table is cached by `StochasticGame.generate` and shared by every copy."""
 
 from __future__ import annotations
 
@@ -133,9 +132,8 @@ class StochasticGame:
         return _generate_cached(seed, num_states, num_agents, num_actions, horizon)
 
     def optimal_return(self) -> tuple[float, np.ndarray]:
-        """Global optimum of the undiscounted `horizon`-step return from state 0, by dynamic programming: ``(J*,
-        policy)``, ``policy[t, s]`` an optimal joint action (time-dependent: stationary per-agent policies may fall
-        short of J*)."""
+        """The global optimum of the undiscounted `horizon`-step return from state 0 by DP: ``(J*, policy)``,
+        ``policy[t, s]`` an optimal joint action (time-dependent: stationary agent policies may fall short of J*)."""
         reward, transition = self.flat_reward.astype(np.float64), self.flat_transition
         value = np.zeros(self.num_states)
         policy = np.zeros((self.horizon, self.num_states), dtype=np.int64)
