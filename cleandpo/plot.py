@@ -54,11 +54,9 @@ def load_curves(
     if not files:
         raise FileNotFoundError(f"no <task>/<algo>/seed_<n>/scalars.csv or <task>/<algo>/seed_<n>.csv.gz under {root}")
     for what, wanted, found in (("task", tasks, {k[0] for k in files}), ("algo", algos, {k[1] for k in files})):
-        unknown = sorted(set(wanted or []) - found)
-        if unknown:
+        if unknown := sorted(set(wanted or []) - found):
             raise ValueError(f"--{what}s {', '.join(unknown)}: not under {root}; there: {', '.join(sorted(found))}")
-    unknown = sorted(set(rename or {}) - {k[1] for k in files})
-    if unknown:
+    if unknown := sorted(set(rename or {}) - {k[1] for k in files}):
         raise ValueError(f"--rename {', '.join(unknown)}: no such algorithm under {root}")
     curves: Curves = defaultdict(lambda: defaultdict(dict))
     for (task, algo, seed), path in files.items():
@@ -228,8 +226,7 @@ def plot(
     from matplotlib.ticker import EngFormatter
 
     tasks = sorted(curves)
-    all_algos = sorted({algo for algos in curves.values() for algo in algos})
-    colours = {algo: f"C{i}" for i, algo in enumerate(all_algos)}
+    colours = {algo: f"C{i}" for i, algo in enumerate(sorted({algo for algos in curves.values() for algo in algos}))}
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.8), squeeze=False)
     for ax, task in zip(axes[0], tasks, strict=True):
         for algo in sorted(curves[task]):
@@ -305,9 +302,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("root", type=Path, help="a cleandpo.benchmark --out or --results folder (e.g. results/mpe)")
     parser.add_argument("--metric", default="charts/episodic_return")
     parser.add_argument("--out", type=Path, help="figure path without suffix (default ROOT/<metric>)")
-    parser.add_argument(
-        "--hline", nargs="+", help="a reference level: VALUE for every panel, or TASK=VALUE per task (e.g. random)"
-    )
+    parser.add_argument("--hline", nargs="+", help="a reference level: VALUE for all panels or TASK=VALUE per task")
     parser.add_argument("--hline-label", default="")
     parser.add_argument("--title", default="")
     parser.add_argument("--final-fraction", type=float, default=0.1, help="share of each run's last points scored")
@@ -330,8 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         renames = parse_renames(args.rename)
         curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames)
         hline = parse_hlines(args.hline, sorted(curves))
-        unknown = sorted(set(references) - set(curves))
-        if unknown:
+        if unknown := sorted(set(references) - set(curves)):
             raise ValueError(f"--reference {', '.join(unknown)}: not a task here; tasks: {', '.join(sorted(curves))}")
         algos = {algo for per_task in curves.values() for algo in per_task}
         for name in args.compare or []:

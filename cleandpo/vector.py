@@ -380,9 +380,7 @@ class VectorEnv:
         self._episode_return += team_reward
         self._episode_length += 1
         done = np.logical_and.reduce([terms[a] | truncs[a] for a in self.agents])
-        infos = dict(infos)
-        infos["done"] = done
-        infos["final_obs"] = obs
+        infos = {**infos, "done": done, "final_obs": obs}
         infos["episode_return"] = self._episode_return.copy()
         infos["episode_length"] = self._episode_length.copy()
         if done.any():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -120,6 +121,8 @@ class MaMuJoCoEnv(ParallelEnv):
         self._action_spaces = {
             agent: gymnasium.spaces.Box(low[ids], high[ids], dtype=np.float32) for agent, ids in agent_ids.items()
         }
+        self._agent_set = set(self.possible_agents)
+        self._action_checks = [(agent, space.shape) for agent, space in self._action_spaces.items()]
 
         self.state_space = self.gym_env.observation_space
         self._labels: dict[str, list[str]] = {}
@@ -212,9 +215,7 @@ class MaMuJoCoEnv(ParallelEnv):
         self._state = state
         self.agents = list(self.possible_agents)
 
-    def step(self, actions: dict[str, Any]):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode (no live agents); call reset() first")
+    def step(self, actions: dict[str, Any]):  # step_global refuses a finished episode
         agents = self.agents  # every agent is live until the episode ends, so these are possible_agents
         state, reward, terminated, truncated, info = self.step_global(self.global_action(actions))
         terms, truncs = dict.fromkeys(agents, terminated), dict.fromkeys(agents, truncated)
@@ -235,10 +236,27 @@ class MaMuJoCoEnv(ParallelEnv):
         return state, float(reward), terminated, truncated, info
 
     def global_action(self, actions: dict[str, Any]) -> np.ndarray:
-        """The v5 action (float64, actuator order, clipped) of the agents' local actions, checked by `check_actions`
-        (a ValueError for missing or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries)."""
-        checked = vector.check_actions(actions, self._action_spaces, None)
-        flat = np.concatenate([checked[agent] for agent in self.possible_agents], dtype=np.float64)
+        """The v5 action (float64, actuator order, clipped) of the agents' local actions; a ValueError for missing
+        or unknown agents, wrong shapes, non-float dtypes and NaN or inf entries (checked here, not by `check_actions`,
+        whose finiteness test per agent would cost 4 % of a single-copy step)."""
+        if not isinstance(actions, dict) or actions.keys() != self._agent_set:
+            given = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
+            raise ValueError(f"actions must be a dict with one entry per agent {self.possible_agents}, got {given}")
+        parts = []
+        for agent, shape in self._action_checks:
+            part = actions[agent]
+            if type(part) is not np.ndarray:
+                part = np.asarray(part)
+            if part.shape != shape:
+                raise ValueError(f"action of {agent!r} has shape {part.shape}; expected {shape}")
+            if part.dtype.kind != "f":
+                raise ValueError(f"action of {agent!r} has dtype {part.dtype}; expected floating point")
+            parts.append(part)
+        flat = np.concatenate(parts, dtype=np.float64)  # the single-agent action's dtype
+        # NaN and inf survive a dot product (one cheap call); only an overflow there needs the full check
+        if not math.isfinite(flat.dot(flat)) and not np.isfinite(flat).all():
+            bad = next(a for a, part in zip(self.possible_agents, parts, strict=True) if not np.isfinite(part).all())
+            raise ValueError(f"action of {bad!r} contains NaN or inf: {actions[bad]}")
         if self._to_actuator is not None:
             flat = flat[self._to_actuator]
         return flat.clip(self._low, self._high, out=flat)  # flat is a fresh array here, so it is clipped in place

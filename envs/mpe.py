@@ -198,8 +198,7 @@ class MPEEnv(BatchedEnv):
             centre = LANDMARK_CENTRE_RANGE * landmark_draws[:, 0]
             self.landmarks[copies, 0] = centre
             if self.task == "line_control":
-                theta = 2 * np.pi * draws[:, -1]
-                self.landmarks[copies, 1] = line_far_landmark(centre, theta)
+                self.landmarks[copies, 1] = line_far_landmark(centre, 2 * np.pi * draws[:, -1])  # its angle theta
         self.t[copies] = 0
         return self.observe(), {}
 
@@ -219,10 +218,7 @@ class MPEEnv(BatchedEnv):
         apart = dist > 0
         magnitude = np.where(apart, CONTACT_FORCE * penetration / np.where(apart, dist, 1.0), 0.0)
         # each pair pushes i by +f and j by -f: sum with the signed pair-agent incidence
-        force = np.empty_like(self.positions)
-        force[..., 0] = np.sum((magnitude * dx)[:, None, :] * self._pair_sign, axis=-1)
-        force[..., 1] = np.sum((magnitude * dy)[:, None, :] * self._pair_sign, axis=-1)
-        return force
+        return np.stack([np.sum((magnitude * d)[:, None, :] * self._pair_sign, axis=-1) for d in (dx, dy)], axis=-1)
 
     def _step(self, actions: dict[str, np.ndarray]):
         action_index = np.stack([actions[a] for a in self.possible_agents], axis=1)  # (E, N)
@@ -280,8 +276,7 @@ class MPEEnv(BatchedEnv):
             # the authors' code sees an entity when its distance is < vision; anything farther reads as zeros
             for dx, dy in ((landmark_dx, landmark_dy), (other_dx, other_dy)):
                 unseen = np.sqrt(dx * dx + dy * dy) >= self.vision
-                dx[unseen] = 0.0
-                dy[unseen] = 0.0
+                dx[unseen] = dy[unseen] = 0.0
         end = 4 + 2 * num_landmarks
         obs[..., 4:end:2], obs[..., 5:end:2] = landmark_dx, landmark_dy
         obs[..., end::2], obs[..., end + 1 :: 2] = other_dx, other_dy

@@ -403,21 +403,16 @@ class SMAXEnv(SMACEnvBase):
         """Restore what `get_state` returned; a state of another map, batch size or episode limit is refused."""
         check_keys(state, (*_SETTINGS, "smax_state", "keys", *_SAVED_ARRAYS), "SMAX")
         for name in _SETTINGS:
-            if state.get(name) != getattr(self, name):
-                raise ValueError(
-                    f"the saved SMAX state has {name}={state.get(name)!r}, this env {name}={getattr(self, name)!r}"
-                )
+            if (saved := state[name]) != (mine := getattr(self, name)):
+                raise ValueError(f"the saved SMAX state has {name}={saved!r}, this env {name}={mine!r}")
         leaves, treedef = self._jax.tree_util.tree_flatten_with_path(self._states)
         saved = state["smax_state"]
-        names = [self._jax.tree_util.keystr(path) for path, _ in leaves]
-        if sorted(saved) != sorted(names):
-            raise ValueError(f"the saved SMAX state has fields {sorted(saved)}; this SMAX version has {sorted(names)}")
-        layout = [
-            _same_layout(saved[name], leaf, f"SMAX state field {name}")
-            for name, (_, leaf) in zip(names, leaves, strict=True)
-        ]
-        keys = _same_layout(state["keys"], self._keys, "PRNG key array")
-        arrays = {attr: _same_layout(state[name], getattr(self, attr), name) for name, attr in _SAVED_ARRAYS.items()}
+        ours = {self._jax.tree_util.keystr(path): leaf for path, leaf in leaves}  # in the tree's order
+        if sorted(saved) != sorted(ours):
+            raise ValueError(f"the saved SMAX state has fields {sorted(saved)}; this SMAX version has {sorted(ours)}")
+        layout = [_layout(saved[name], leaf, f"SMAX state field {name}") for name, leaf in ours.items()]
+        keys = _layout(state["keys"], self._keys, "PRNG key array")
+        arrays = {attr: _layout(state[name], getattr(self, attr), name) for name, attr in _SAVED_ARRAYS.items()}
         self._states = self._jax.tree_util.tree_unflatten(treedef, [self._jnp.asarray(value) for value in layout])
         self._keys = self._jnp.asarray(keys)
         for attr, value in arrays.items():
@@ -425,7 +420,7 @@ class SMAXEnv(SMACEnvBase):
         self._ever_reset = np.ones(self.num_envs, dtype=bool)  # a restored batch is running (BatchedEnv.step checks)
 
 
-def _same_layout(value: Any, like: Any, what: str) -> np.ndarray:
+def _layout(value: Any, like: Any, what: str) -> np.ndarray:
     value = np.asarray(value)
     if value.shape != like.shape or value.dtype != like.dtype:
         mine = f"{like.dtype}{list(like.shape)}"

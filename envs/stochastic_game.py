@@ -101,8 +101,7 @@ class StochasticGame:
                 "np.savez(path, reward=reward, transition=transition)"
             )
         with data:
-            missing = {"reward", "transition"} - set(data.files)
-            if missing:
+            if missing := {"reward", "transition"} - set(data.files):
                 raise ValueError(f"game file {name} lacks the arrays {sorted(missing)}; it has {data.files}")
             try:
                 reward, transition = data["reward"], data["transition"]
