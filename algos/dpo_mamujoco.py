@@ -1,5 +1,4 @@
 # DPO on multi-agent MuJoCo (HalfCheetah 3x2, Hopper 3x1, ...), Gaussian policies; docs: docs/results/mamujoco.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -257,7 +256,6 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = observe(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
@@ -274,7 +272,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths = [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -333,7 +331,7 @@ if __name__ == "__main__":
         b_old_logstd = agents.actor_logstd.detach().clone()  # (N, A): the policy's before this update
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         b_inds = np.arange(args.batch_size)
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
@@ -376,7 +374,8 @@ if __name__ == "__main__":
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
         run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args)
-        sps = int((iteration - start_iteration + 1) * args.batch_size / (time.time() - start_time))  # this process
+        run.lap("update", global_step)
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -388,13 +387,10 @@ if __name__ == "__main__":
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", time.time() - update_start, global_step)
         run.print_progress(iteration, global_step, sps, episodic_return=mean_return, kl=mb_kl.mean())
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
             run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, episodic length {mean_length:.0f} (last episodes logged)")
-    envs.close()
     run.close()

@@ -1,5 +1,4 @@
 # DPO on the MPE tasks (simple spread, line control, circle control); docs: docs/results/mpe.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,7 +255,6 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
@@ -264,7 +262,6 @@ if __name__ == "__main__":
         beta1, beta2 = saved["beta1"].to(device), saved["beta2"].to(device)
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-    start_step = global_step  # SPS counts this process's steps only
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = success_rate = float("nan")
 
@@ -274,7 +271,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths, episode_successes, episode_distances = [], [], [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -340,7 +337,7 @@ if __name__ == "__main__":
         b_returns = returns.reshape(-1, num_agents)
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         b_inds = np.arange(args.batch_size)
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
@@ -365,8 +362,8 @@ if __name__ == "__main__":
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
         run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args)
-        update_seconds = time.time() - update_start
-        sps = int((global_step - start_step) / (time.time() - start_time))
+        run.lap("update", global_step)
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -376,8 +373,6 @@ if __name__ == "__main__":
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
         run.print_progress(
             iteration, global_step, sps, episodic_return=mean_return, success_rate=success_rate, kl=mb_kl.mean()
         )
@@ -386,5 +381,4 @@ if __name__ == "__main__":
             run.save(**stateful, beta1=beta1, beta2=beta2, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
-    envs.close()
     run.close()

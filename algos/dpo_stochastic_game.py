@@ -1,5 +1,4 @@
 # DPO on the random cooperative stochastic game; docs: docs/results/stochastic_game.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,7 +7,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from cleandpo.envs import stochastic_game
-from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_returns, require
 from cleandpo.vector import VectorEnv
 
 BETA_MIN, BETA_MAX, KL_EPS = 1e-6, 1e6, 1e-12  # betas kept finite; sqrt(D + KL_EPS): d sqrt(D)/dD is infinite at 0
@@ -223,11 +222,7 @@ if __name__ == "__main__":
     writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     game, agent_ids = envs.env.game, envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
-    optimal_return, random_return = game_optimum(game), game.random_return()
-    print(
-        f"game: {game.num_states} states, {num_agents} agents, {num_actions} actions; "
-        f"optimal return {optimal_return:.2f}, random return {random_return:.2f}"
-    )
+    optimal_return, random_return = game_returns(game)  # the normalised score's two ends, printed
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
@@ -250,7 +245,6 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
@@ -261,14 +255,13 @@ if __name__ == "__main__":
         previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
     true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-    start_step = global_step  # SPS counts this process's steps only
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths = [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -326,7 +319,7 @@ if __name__ == "__main__":
         b_returns = returns.reshape(-1, num_agents)
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         b_inds = np.arange(args.batch_size)
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
@@ -351,16 +344,15 @@ if __name__ == "__main__":
         check_finite("KL(pi_old || pi_new)", iteration_kl, iteration, global_step)
         run.log_per_agent("dpo", global_step, kl=iteration_kl, beta1=beta1, beta2=beta2)
         beta1, beta2 = adapt_betas(beta1, beta2, iteration_kl, args)
-        update_seconds = time.time() - update_start
+        run.lap("update", global_step)
         # exact evaluation of the current joint policy, which this game allows
-        eval_start = time.time()
         true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-        writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
+        run.lap("eval", global_step)
         if previous_true_return is not None:
             non_decreasing += true_return >= previous_true_return - 1e-9
         previous_true_return = true_return
         normalized_score = (true_return - random_return) / (optimal_return - random_return)
-        sps = int((global_step - start_step) / (time.time() - start_time))
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -375,8 +367,6 @@ if __name__ == "__main__":
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
         run.print_progress(
             iteration, global_step, sps, true_return=true_return, normalized_score=normalized_score, kl=mb_kl.mean()
         )
@@ -391,5 +381,4 @@ if __name__ == "__main__":
         f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), optimal "
         f"{optimal_return:.2f}, random {random_return:.2f}; did not decrease in {monotonic:.0%} of iterations"
     )
-    envs.close()
     run.close()

@@ -1,5 +1,4 @@
 # IPPO (PPO-clip per agent) on multi-agent MuJoCo, Gaussian policies; docs: docs/results/mamujoco.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,7 +233,6 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = observe(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
@@ -250,7 +248,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths = [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -309,7 +307,7 @@ if __name__ == "__main__":
         b_old_logstd = agents.actor_logstd.detach().clone()  # (N, A): the policy's before this update
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         b_inds = np.arange(args.batch_size)
         clipfracs = []
         for _epoch in range(args.update_epochs):
@@ -348,7 +346,8 @@ if __name__ == "__main__":
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 optimizer.step()
 
-        sps = int((iteration - start_iteration + 1) * args.batch_size / (time.time() - start_time))  # this process
+        run.lap("update", global_step)
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -361,13 +360,10 @@ if __name__ == "__main__":
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", time.time() - update_start, global_step)
         run.print_progress(iteration, global_step, sps, episodic_return=mean_return, kl=mb_kl.mean())
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
             run.save(**stateful, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, episodic length {mean_length:.0f} (last episodes logged)")
-    envs.close()
     run.close()

@@ -1,5 +1,4 @@
 # IPPO (PPO-clip per agent) on the MPE tasks (simple spread, line control, circle control); docs: docs/results/mpe.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,14 +232,12 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     if run.saved:  # continue exactly where the saved run stood
         saved = run.restore(**stateful)  # the state dicts of the networks, optimizers and envs
         next_obs, next_done = saved["next_obs"].to(device), saved["next_done"].to(device)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-    start_step = global_step  # SPS counts this process's steps only
     video = run.video_recorder(envs.env, args.capture_video, args.video_interval)  # GIFs of copy 0's episodes
     mean_return = success_rate = float("nan")
 
@@ -250,7 +247,7 @@ if __name__ == "__main__":
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
         video.arm(iteration)
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths, episode_successes, episode_distances = [], [], [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -316,7 +313,7 @@ if __name__ == "__main__":
         b_returns = returns.reshape(-1, num_agents)
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         clipfracs = []
         b_inds = np.arange(args.batch_size)
         for _epoch in range(args.update_epochs):
@@ -338,8 +335,8 @@ if __name__ == "__main__":
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 optimizer.step()
 
-        update_seconds = time.time() - update_start
-        sps = int((global_step - start_step) / (time.time() - start_time))
+        run.lap("update", global_step)
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -350,8 +347,6 @@ if __name__ == "__main__":
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
         run.print_progress(
             iteration, global_step, sps, episodic_return=mean_return, success_rate=success_rate, kl=mb_kl.mean()
         )
@@ -360,5 +355,4 @@ if __name__ == "__main__":
             run.save(**stateful, next_obs=next_obs, next_done=next_done)
 
     print(f"final episodic return {mean_return:.2f}, success rate {success_rate:.2f} (last iteration's episodes)")
-    envs.close()
     run.close()

@@ -1,5 +1,4 @@
 # IPPO (PPO-clip per agent) on SMAC maps (StarCraft II via oxwhirl/smac, or JaxMARL's SMAX); docs: docs/results/smac.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,7 +8,6 @@ from torch import Tensor
 
 from cleandpo.envs import smac
 from cleandpo.evaluate import episode_per_copy
-from cleandpo.run import RESUME_MAY_CHANGE as MAY_CHANGE
 from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require, step_agents
 from cleandpo.vector import VectorEnv
 
@@ -29,7 +27,8 @@ class Args(ExperimentArgs):
     map_name: str = "3s5z"
     """the SMAC map (paper: 2s3z, 8m, 3s5z, 27m_vs_30m, MMM2; SMAX has no MMM2)"""
     backend: str = "auto"
-    """`sc2` (real StarCraft II), `smax` (JaxMARL's SMAX, not comparable to SC2), or `auto` (sc2 when installed)"""
+    """`sc2` (real StarCraft II), `smax` (JaxMARL's SMAX, not comparable to SC2), or `auto` (sc2 when installed; the
+    run's args record the backend it resolved to, which a resumed run keeps)"""
     episode_limit: int | None = None
     """steps until an episode is truncated; None is the backend's (SMAX 100; SMAC per map)"""
 
@@ -70,36 +69,27 @@ class Args(ExperimentArgs):
     """the mini-batch size per agent (computed in runtime)"""
     num_iterations: int = 0
     """the number of iterations (computed in runtime)"""
-    backend_used: str = ""
-    """the backend that runs, `auto` resolved (computed in runtime)"""
 
     @property
     def env_id(self) -> str:
         """The run folder's prefix, `runs/{env_id}__{exp_name}__{seed}__{time}`: backend and map, e.g. smax_3s5z."""
-        return f"{self.backend_used}_{self.map_name}"
+        return f"{self.backend}_{self.map_name}"
 
 
 MASKED_LOGIT = -1e8  # finite: with -inf, p log p of an illegal action is 0 * -inf = NaN
+NEXTS = ("next_obs", "next_mask", "next_alive", "next_done")  # the rollout's carried state, as a checkpoint keeps it
 
 
 def check_args(args: Args) -> None:
-    """Fail before any work, naming the bad value and the valid range; resolves `--backend auto` into backend_used."""
+    """Fail before any work, naming the bad value and the valid range; resolves `--backend auto`."""
     require(args, "> 0", "learning_rate", "clip_coef", "max_grad_norm")
     require(args, ">= 1", "hidden_size", "eval_interval", "eval_episodes", "episode_limit")  # None: the backend's
     require(args, "in [0, 1]", "gamma", "gae_lambda")
     require(args, ">= 0", "ent_coef")
-    if args.backend not in smac.BACKENDS:
-        raise ValueError(f"--backend {args.backend!r} is not a backend; valid: {', '.join(smac.BACKENDS)}")
-    try:
-        backend = smac.check_map(args.map_name, args.backend)
+    try:  # an unknown backend, a map it lacks, or no StarCraft II for sc2
+        args.backend = smac.check_map(args.map_name, args.backend)
     except ValueError as error:
         raise ValueError(f"--map-name {args.map_name!r} with --backend {args.backend}: {error}") from None
-    if args.backend_used and args.backend_used != backend:  # a resumed run must play on the backend it trained on
-        raise ValueError(
-            f"--resume {args.resume!r}: the run used backend {args.backend_used!r}, but --backend {args.backend} "
-            f"resolves to {backend!r} here"
-        )
-    args.backend_used = backend
 
 
 def make_env(args: Args, num_envs: int | None = None) -> VectorEnv:
@@ -108,7 +98,7 @@ def make_env(args: Args, num_envs: int | None = None) -> VectorEnv:
         smac.batched_env(
             map_name=args.map_name,
             num_envs=args.num_envs if num_envs is None else num_envs,
-            backend=args.backend_used or args.backend,
+            backend=args.backend,
             episode_limit=args.episode_limit,
         )
     )
@@ -168,14 +158,14 @@ def masked_mean(x: Tensor, weight: Tensor) -> Tensor:
     return (x * weight).sum(0) / weight.sum(0).clamp(min=1.0)
 
 
-def masked_categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor, action_mask: Tensor) -> Tensor:
-    """KL(pi_old || pi_new) summed over the legal actions of each sample; illegal actions contribute exactly 0."""
-    return torch.where(action_mask, old_logprobs.exp() * (old_logprobs - new_logprobs), 0.0).sum(-1)
-
-
 def masked_entropy(logprobs: Tensor, action_mask: Tensor) -> Tensor:
     """Entropy over the legal actions of each sample."""
     return -torch.where(action_mask, logprobs.exp() * logprobs, 0.0).sum(-1)
+
+
+def masked_categorical_kl(old_logprobs: Tensor, new_logprobs: Tensor, action_mask: Tensor) -> Tensor:
+    """KL(pi_old || pi_new) summed over the legal actions of each sample; illegal actions contribute exactly 0."""
+    return torch.where(action_mask, old_logprobs.exp() * (old_logprobs - new_logprobs), 0.0).sum(-1)
 
 
 def ppo_policy_loss(ratio: Tensor, advantages: Tensor, alive: Tensor, clip_coef: float) -> Tensor:
@@ -186,8 +176,7 @@ def ppo_policy_loss(ratio: Tensor, advantages: Tensor, alive: Tensor, clip_coef:
 
 
 if __name__ == "__main__":
-    may_change = (*MAY_CHANGE, "eval_interval")  # the greedy evaluations draw nothing the training draws
-    run = Run(Args, check_args, __file__, may_change_on_resume=may_change)
+    run = Run(Args, check_args, __file__)
     args = run.args
     args.batch_size = int(args.num_envs * args.num_steps)
     args.minibatch_size = int(args.batch_size // args.num_minibatches)
@@ -219,15 +208,14 @@ if __name__ == "__main__":
     def to_tensor(per_agent: dict[str, np.ndarray], dtype: torch.dtype = torch.float32) -> Tensor:
         return torch.as_tensor(np.stack([per_agent[a] for a in agent_ids], axis=1), dtype=dtype, device=device)
 
+    @torch.no_grad()
     def greedy(obs: dict[str, np.ndarray], infos: dict) -> dict[str, np.ndarray]:
         """Each agent's most probable legal action: the evaluations' policy, one episode per copy of `eval_envs`."""
-        with torch.no_grad():
-            logprobs = agents.get_logprobs(to_tensor(obs), to_tensor(infos["action_mask"], torch.bool))
-        return {a: logprobs[:, i].argmax(-1).cpu().numpy() for i, a in enumerate(agent_ids)}
+        best = agents.get_logprobs(to_tensor(obs), to_tensor(infos["action_mask"], torch.bool)).argmax(-1).cpu().numpy()
+        return {a: best[:, i] for i, a in enumerate(agent_ids)}
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs_np, next_infos = envs.reset(seed=args.seed)
     next_obs = to_tensor(next_obs_np)
     next_mask, next_alive = to_tensor(next_infos["action_mask"], torch.bool), to_tensor(next_infos["alive"])
@@ -236,10 +224,8 @@ if __name__ == "__main__":
     if run.saved:  # continue exactly where the saved run stood
         saved = run.restore(**stateful)  # the state dicts of the networks and optimizer, the envs' states
         if saved["envs"] is not None:  # None on sc2: StarCraft II cannot save a game (its episodes restart)
-            next_obs, next_mask = saved["next_obs"].to(device), saved["next_mask"].to(device)
-            next_alive, next_done = saved["next_alive"].to(device), saved["next_done"].to(device)
+            next_obs, next_mask, next_alive, next_done = (saved[k].to(device) for k in NEXTS)
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
-    start_step = global_step  # SPS counts this process's steps only
     mean_return = win_rate = eval_return = eval_win_rate = float("nan")
 
     for iteration in range(start_iteration, args.num_iterations + 1):
@@ -247,8 +233,7 @@ if __name__ == "__main__":
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
-        rollout_start = time.time()
-        env_seconds = 0.0
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths, episode_wins = [], [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -266,18 +251,14 @@ if __name__ == "__main__":
             logprobs[step] = all_logprobs
 
             # TRY NOT TO MODIFY: execute the game and log data.
-            action_np = action.cpu().numpy()
-            env_start = time.time()
-            env_actions = {a: action_np[:, i] for i, a in enumerate(agent_ids)}
-            next_obs_np, reward, terminations, truncations, infos = envs.step(env_actions)
+            env_actions = dict(zip(agent_ids, action.cpu().numpy().T, strict=True))  # agent -> (num_envs,) actions
+            next_obs_np, reward, terminations, truncations, infos = run.timed("env", envs.step, env_actions)
             check_finite("observation", next_obs_np, iteration, global_step)
             check_finite("reward", reward, iteration, global_step)
-            env_seconds += time.time() - env_start
             rewards[step] = to_tensor(reward)
             terminated, truncated = to_tensor(terminations), to_tensor(truncations)
             if truncated.any():  # bootstrap from the final observation where the time limit, not the task, ended it
-                # a finished copy's `alive` info already describes its next episode; `final_alive` is its last step's
-                final_alive = to_tensor(infos["final_alive"])
+                final_alive = to_tensor(infos["final_alive"])  # its last step's (`alive` is already the next episode's)
                 with torch.no_grad():
                     final_values = agents.get_value(to_tensor(infos["final_obs"]))
                 rewards[step] += args.gamma * final_values * truncated * (1 - terminated) * final_alive
@@ -309,13 +290,11 @@ if __name__ == "__main__":
             returns = advantages + values
 
         # flatten the batch, keeping the agent axis: (batch, agent, ...)
-        b_obs, b_masks, b_logprobs = (x.reshape(-1, num_agents, x.shape[-1]) for x in (obs, masks, logprobs))
-        b_alives, b_actions, b_advantages, b_returns = (
-            x.reshape(-1, num_agents) for x in (alives, actions, advantages, returns)
-        )
+        b_obs, b_masks, b_logprobs = (x.flatten(0, 1) for x in (obs, masks, logprobs))
+        b_alives, b_actions, b_advantages, b_returns = (x.flatten(0, 1) for x in (alives, actions, advantages, returns))
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         clipfracs = []
         b_inds = np.arange(args.batch_size)
         for _epoch in range(args.update_epochs):
@@ -361,16 +340,15 @@ if __name__ == "__main__":
                 has_samples = mb_alive.sum(0) > 0  # an agent dead throughout the minibatch learns nothing from it
                 step_agents(optimizer, actor_params + critic_params, has_samples)
 
-        update_seconds = time.time() - update_start
+        run.lap("update", global_step)
 
-        eval_start = time.time()
         if iteration % args.eval_interval == 0 or iteration == args.num_iterations:
             battles = episode_per_copy(eval_envs, greedy, keys=("episode_return", "battle_won"))  # new ones each time
             eval_return, eval_win_rate = battles["episode_return"].mean(), battles["battle_won"].mean()
             writer.add_scalar("eval/episodic_return", eval_return, global_step)
             writer.add_scalar("eval/win_rate", eval_win_rate, global_step)
-            writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
-        sps = int((global_step - start_step) / (time.time() - start_time))
+            run.lap("eval", global_step)
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -381,20 +359,13 @@ if __name__ == "__main__":
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/env_seconds", env_seconds, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
         figures = dict(episodic_return=mean_return, win_rate=win_rate, eval_win_rate=eval_win_rate, kl=mb_kl.mean())
         run.print_progress(iteration, global_step, sps, **figures)
 
         if run.checkpoint_now(global_step, iteration, last=iteration == args.num_iterations):
-            nexts = dict(next_obs=next_obs, next_mask=next_mask, next_alive=next_alive, next_done=next_done)
+            nexts = dict(zip(NEXTS, (next_obs, next_mask, next_alive, next_done), strict=True))
             run.save(**stateful, **nexts)
 
-    print(
-        f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes); "
-        f"greedy evaluation: return {eval_return:.3f}, win rate {eval_win_rate:.2f} over {args.eval_episodes} episodes"
-    )
-    envs.close()
-    eval_envs.close()
+    print(f"final episodic return {mean_return:.3f}, win rate {win_rate:.2f} (last iteration's episodes)")
+    print(f"greedy evaluation: return {eval_return:.3f}, win rate {eval_win_rate:.2f} ({args.eval_episodes} episodes)")
     run.close()

@@ -1,5 +1,4 @@
 # IPPO (PPO-clip per agent) on the random cooperative stochastic game; docs: docs/results/stochastic_game.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -8,7 +7,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from cleandpo.envs import stochastic_game
-from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_returns, require
 from cleandpo.vector import VectorEnv
 
 
@@ -202,11 +201,7 @@ if __name__ == "__main__":
     writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
     game, agent_ids = envs.env.game, envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
-    optimal_return, random_return = game_optimum(game), game.random_return()
-    print(
-        f"game: {game.num_states} states, {num_agents} agents, {num_actions} actions; "
-        f"optimal return {optimal_return:.2f}, random return {random_return:.2f}"
-    )
+    optimal_return, random_return = game_returns(game)  # the normalised score's two ends, printed
 
     agents = Agents(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     actor_params, critic_params = list(agents.actor.parameters()), list(agents.critic.parameters())
@@ -227,7 +222,6 @@ if __name__ == "__main__":
 
     # TRY NOT TO MODIFY: start the game
     global_step, start_iteration = 0, 1
-    start_time = time.time()
     next_obs = to_tensor(envs.reset(seed=args.seed)[0])
     next_done = torch.zeros((args.num_envs, num_agents), device=device)
     previous_true_return, non_decreasing = None, 0
@@ -237,14 +231,13 @@ if __name__ == "__main__":
         previous_true_return, non_decreasing = saved["previous_true_return"], saved["non_decreasing"]
         global_step, start_iteration = saved["global_step"], saved["iteration"] + 1
     true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-    start_step = global_step  # SPS counts this process's steps only
 
     for iteration in range(start_iteration, args.num_iterations + 1):
         if args.anneal_lr:
             frac = 1.0 - (iteration - 1.0) / args.num_iterations
             optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
-        rollout_start = time.time()
+        run.lap()  # the iteration's timer: each phase below logs perf/{phase}_seconds
         episode_returns, episode_lengths = [], []
         for step in range(0, args.num_steps):
             global_step += args.num_envs
@@ -302,7 +295,7 @@ if __name__ == "__main__":
         b_returns = returns.reshape(-1, num_agents)
 
         # Optimizing the policy and value network
-        update_start = time.time()
+        run.lap("rollout", global_step)
         b_inds = np.arange(args.batch_size)
         clipfracs = []
         for _epoch in range(args.update_epochs):
@@ -324,16 +317,15 @@ if __name__ == "__main__":
                 check_finite("critic gradient norm", critic_norms, iteration, global_step)
                 optimizer.step()
 
-        update_seconds = time.time() - update_start
+        run.lap("update", global_step)
         # exact evaluation of the current joint policy, which this game allows
-        eval_start = time.time()
         true_return = game.policy_return(policy_table(agents, game.num_states, num_agents, device))
-        writer.add_scalar("perf/eval_seconds", time.time() - eval_start, global_step)
+        run.lap("eval", global_step)
         if previous_true_return is not None:
             non_decreasing += true_return >= previous_true_return - 1e-9
         previous_true_return = true_return
         normalized_score = (true_return - random_return) / (optimal_return - random_return)
-        sps = int((global_step - start_step) / (time.time() - start_time))
+        sps = run.sps(global_step)
 
         # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -349,8 +341,6 @@ if __name__ == "__main__":
         writer.add_scalar("losses/kl", mb_kl.mean().item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        writer.add_scalar("perf/rollout_seconds", update_start - rollout_start, global_step)
-        writer.add_scalar("perf/update_seconds", update_seconds, global_step)
         run.print_progress(
             iteration, global_step, sps, true_return=true_return, normalized_score=normalized_score, kl=mb_kl.mean()
         )
@@ -365,5 +355,4 @@ if __name__ == "__main__":
         f"final true return {true_return:.2f} (greedy {game.policy_return(greedy_policy):.2f}), optimal "
         f"{optimal_return:.2f}, random {random_return:.2f}; did not decrease in {monotonic:.0%} of iterations"
     )
-    envs.close()
     run.close()

@@ -1,5 +1,4 @@
 # Independent Q-learning (a DQN per agent) on the random stochastic game; docs: docs/results/stochastic_game.md
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -7,7 +6,7 @@ import torch
 import torch.nn as nn
 
 from cleandpo.envs import stochastic_game
-from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_optimum, require
+from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_returns, require
 from cleandpo.vector import VectorEnv
 
 
@@ -72,21 +71,13 @@ def check_args(args: Args) -> None:
     require(args, "> 0", "learning_rate", "max_grad_norm", "exploration_fraction")
     require(args, ">= 1", "num_envs", "buffer_size", "batch_size", "target_network_frequency", "train_frequency")
     require(args, "in [0, 1]", "gamma", "tau", "start_e", "end_e")
-    if args.buffer_size < args.num_envs:
-        raise ValueError(
-            f"--buffer-size {args.buffer_size} is smaller than one step of all copies (--num-envs {args.num_envs}): "
-            "a step would overwrite its own transitions"
-        )
-    if args.eval_frequency < args.num_envs:
-        raise ValueError(f"--eval-frequency {args.eval_frequency} must be >= --num-envs {args.num_envs}")
+    require(args, ">= num_envs", "buffer_size", why="a smaller one would overwrite a step's own transitions")
+    require(args, ">= num_envs", "eval_frequency")
     require(args, ">= 1", "hidden_size", "num_states", "num_agents")
     require(args, ">= 2", "num_actions")
     if args.env_id != "stochastic_game":
         raise ValueError(f"--env-id {args.env_id!r} is not a task of this script; valid: 'stochastic_game'")
-    if args.total_timesteps <= args.learning_starts:
-        raise ValueError(
-            f"--total-timesteps {args.total_timesteps} must exceed --learning-starts {args.learning_starts}"
-        )
+    require(args, "> learning_starts", "total_timesteps")
 
 
 def make_env(args: Args) -> VectorEnv:
@@ -178,11 +169,7 @@ if __name__ == "__main__":
     game = envs.env.game
     agent_ids = envs.agents
     num_agents, obs_size, num_actions = len(agent_ids), game.num_states, game.num_actions
-    optimal_return, random_return = game_optimum(game), game.random_return()
-    print(
-        f"game: {game.num_states} states, {num_agents} agents, {num_actions} actions; "
-        f"optimal return {optimal_return:.2f}, random return {random_return:.2f}"
-    )
+    optimal_return, random_return = game_returns(game)  # the normalised score's two ends, printed
 
     q_network = QNetworks(num_agents, obs_size, num_actions, args.hidden_size).to(device)
     optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=True)
@@ -208,7 +195,7 @@ if __name__ == "__main__":
         return np.stack([per_agent[a] for a in agent_ids], axis=1)
 
     # TRY NOT TO MODIFY: start the game
-    start_time = time.time()
+    run.lap()  # starts the clock of run.sps
     obs_np, _ = envs.reset(seed=args.seed)
     obs = stack(obs_np)
     num_vector_steps = args.total_timesteps // args.num_envs
@@ -223,7 +210,6 @@ if __name__ == "__main__":
         start_vector_step, gradient_steps = saved["vector_step"] + 1, saved["gradient_steps"]
         episode_returns = list(saved["episode_returns"])
         previous_true_return, non_decreasing, evaluations = saved["monotonic"]
-    start_step = start_vector_step * args.num_envs  # SPS counts this process's steps only
     for vector_step in range(start_vector_step, num_vector_steps):
         global_step = (vector_step + 1) * args.num_envs
         # ALGO LOGIC: put action logic here
@@ -288,7 +274,7 @@ if __name__ == "__main__":
                 evaluations += 1
             previous_true_return = true_return
             normalized_score = (true_return - random_return) / (optimal_return - random_return)
-            sps = int((global_step - start_step) / (time.time() - start_time))
+            sps = run.sps(global_step)
             writer.add_scalar("charts/true_return", true_return, global_step)
             writer.add_scalar("charts/optimal_return", optimal_return, global_step)
             writer.add_scalar("charts/normalized_score", normalized_score, global_step)
@@ -302,11 +288,7 @@ if __name__ == "__main__":
             writer.add_scalar("losses/q_values", old_val.mean().item(), global_step)
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
-            print(
-                f"global_step={global_step} SPS={sps} epsilon={epsilon:.2f} "
-                f"true_return={true_return:.2f} normalized_score={normalized_score:.3f}",
-                flush=True,
-            )
+            run.print_progress(None, global_step, sps, epsilon=epsilon, true_return=true_return, score=normalized_score)
 
         due = (vector_step + 1) % args.save_interval == 0
         if run.checkpoint_now(global_step, None, last=vector_step == num_vector_steps - 1, due=due):
@@ -317,9 +299,6 @@ if __name__ == "__main__":
             run.save(**stateful, **counters, replay=memory, obs=obs, monotonic=monotonic)
 
     true_return = game.policy_return(greedy_policy_table(q_network, game.num_states, num_agents, device))
-    print(
-        f"final greedy true return {true_return:.2f}, optimal {optimal_return:.2f}, random {random_return:.2f}; "
-        f"true return did not decrease in {non_decreasing / max(evaluations, 1):.0%} of evaluations"
-    )
-    envs.close()
+    print(f"final greedy true return {true_return:.2f}, optimal {optimal_return:.2f}, random {random_return:.2f}")
+    print(f"the true return did not decrease in {non_decreasing / max(evaluations, 1):.0%} of evaluations")
     run.close()

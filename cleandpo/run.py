@@ -76,13 +76,15 @@ import torch.nn as nn
 # refused in one line by `Run.restore`'s own checks): SMAC's env states as `envs` and `eval_envs` (None where the env
 # cannot save), MaMuJoCo's normalisation statistics inside `envs` (cleandpo.wrappers.NormalizeVectorEnv)
 CHECKPOINT_FORMAT = 2
-# options a resumed run may change: they decide how long the run goes on, how often it reports or saves, where it is
-# tracked and how many threads compute it, never what it computes
+# options a resumed run may change: they decide how long the run goes on, how often it reports, evaluates or saves,
+# where it is tracked and how many threads compute it, never what it computes (SMAC's greedy evaluations play their own
+# env copies and draw nothing the training draws)
 RESUME_MAY_CHANGE = (
     "total_timesteps",
     "save_model",
     "save_interval",
     "log_interval",
+    "eval_interval",
     "torch_threads",
     "compile",
     "track",
@@ -92,6 +94,7 @@ RESUME_MAY_CHANGE = (
 SEED_MAX = 2**32 - 1  # numpy's limit
 
 A = TypeVar("A")
+T = TypeVar("T")
 
 
 @dataclass
@@ -146,16 +149,25 @@ CONDITIONS: dict[str, Callable[[Any], bool]] = {
 }
 
 
-def require(args: Any, condition: str, *names: str) -> None:
+def require(args: Any, condition: str, *names: str, why: str = "") -> None:
     """Raise `ValueError("--name must be CONDITION, got VALUE")` for the first field failing `condition`.
 
-    Conditions: "> 0", ">= 0", ">= 1", ">= 2", "> 1", "in [0, 1]". A None value (an optional option left unset) passes.
+    Conditions: "> 0", ">= 0", ">= 1", ">= 2", "> 1", "in [0, 1]", or a bound by another field, "> field" or
+    ">= field" (the message names both options and their values). A None value (an optional option left unset) passes.
+    `why`, when given, ends the message (what would go wrong).
     """
-    test = CONDITIONS[condition]
+    bound = re.fullmatch(r"(>=?) ([a-z_]+)", condition)
+    if bound and condition not in CONDITIONS:
+        operator, other = bound.groups()
+        limit = getattr(args, other)
+        test = (lambda v: v > limit) if operator == ">" else (lambda v: v >= limit)
+        condition = f"{operator} {option(other)} {limit}"
+    else:
+        test = CONDITIONS[condition]
     for name in names:
         value = getattr(args, name)
         if value is not None and not test(value):  # written so that NaN fails every condition
-            raise ValueError(f"{option(name)} must be {condition}, got {value}")
+            raise ValueError(f"{option(name)} must be {condition}, got {value}" + (f": {why}" if why else ""))
 
 
 def require_choice(args: Any, name: str, choices: Iterable[Any], problem: str = "is not valid") -> None:
@@ -299,6 +311,14 @@ def game_optimum(game: Any) -> float:
         f"game: exact optimum by dynamic programming, {game.horizon} passes over its {megabytes:,.0f} MB transition "
         f"table (once per game: cached in {cache_dir()})...",
     )
+
+
+def game_returns(game: Any) -> tuple[float, float]:
+    """The two ends of a game's normalised score, (optimal return, random return), printed with the game's sizes."""
+    optimal_return, random_return = game_optimum(game), game.random_return()
+    sizes = f"{game.num_states} states, {game.num_agents} agents, {game.num_actions} actions"
+    print(f"game: {sizes}; optimal return {optimal_return:.2f}, random return {random_return:.2f}", flush=True)
+    return optimal_return, random_return
 
 
 def save_checkpoint(path: str, checkpoint: dict) -> None:
@@ -617,6 +637,10 @@ class Run:
         self.progress: tuple[int, int | None] | None = None  # (global_step, iteration) of the last finished iteration
         self.stop_requested = False
         self.wandb_id: str | None = None
+        self.envs: list[Any] = []  # what make_env built; close() closes them
+        self.lap_time: float | None = None  # see lap()
+        self.clock_start = 0.0
+        self.timers: dict[str, float] = {}  # see timed()
         argv = sys.argv[1:] if argv is None else argv
         signal.signal(signal.SIGINT, self._on_interrupt)
         captured = io.StringIO()
@@ -653,11 +677,15 @@ class Run:
         self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     def make_env(self, factory: Callable[[Any], A]) -> A:
-        """`factory(args)`; a ValueError from an environment port is the user's argument: one line, exit 2."""
+        """`factory(args)`; a ValueError from an environment port is the user's argument: one line, exit 2.
+
+        `close()` closes what it returns."""
         try:
-            return factory(self.args)
+            env = factory(self.args)
         except ValueError as error:
             argument_error(str(error))
+        self.envs.append(env)
+        return env
 
     def open(self):
         """Create runs/NAME (or reopen a resumed run's), start wandb when tracking; returns the TensorBoard writer."""
@@ -795,21 +823,60 @@ class Run:
         if self.stop_requested:
             self._stop()
 
-    def print_progress(self, iteration: int, global_step: int, sps: int, **figures: float | torch.Tensor) -> None:
+    def lap(self, name: str | None = None, global_step: int | None = None) -> float:
+        """Seconds since the previous lap, logged as `perf/{name}_seconds` when named (with the `timed` sums).
+
+        A script calls `run.lap()` where an iteration starts and `run.lap("rollout", global_step)` (and so on) after
+        each phase. The first lap also starts the clock of `sps`, so start-up work (a JIT compile, a game's optimum)
+        never counts against the steps per second.
+        """
+        now = time.perf_counter()
+        if self.lap_time is None:
+            self.lap_time = self.clock_start = now
+        elapsed, self.lap_time = now - self.lap_time, now
+        if name is not None:
+            for timer, seconds in {name: elapsed, **self.timers}.items():
+                self.writer.add_scalar(f"perf/{timer}_seconds", seconds, global_step)
+        self.timers = {}
+        return elapsed
+
+    def timed(self, name: str, function: Callable[..., T], *args: Any) -> T:
+        """`function(*args)`, its seconds summed into `perf/{name}_seconds`, which the next named `lap` logs."""
+        start = time.perf_counter()
+        try:
+            return function(*args)
+        finally:
+            self.timers[name] = self.timers.get(name, 0.0) + time.perf_counter() - start
+
+    def sps(self, global_step: int) -> int:
+        """Joint steps per second of this process since its first `lap` (a resumed run counts from where it resumed)."""
+        start_step = self.saved["global_step"] if self.saved else 0
+        return int((global_step - start_step) / max(time.perf_counter() - self.clock_start, 1e-9))
+
+    def print_progress(
+        self, iteration: int | None, global_step: int, sps: int, **figures: float | torch.Tensor
+    ) -> None:
         """Every `--log-interval` iterations and after the last: `iteration I/N global_step=G SPS=S name=value ...`
-        (`cleandpo.benchmark` reads this line to show a run's progress)."""
+        (`cleandpo.benchmark` reads this line to show a run's progress). A script without iterations (IQL) passes
+        None and prints `global_step=G SPS=S ...` on every call."""
         args = self.args
-        if iteration % args.log_interval == 0 or iteration == args.num_iterations:
-            values = " ".join(f"{name}={float(value):.4g}" for name, value in figures.items())
-            print(
-                f"iteration {iteration}/{args.num_iterations} global_step={global_step} SPS={sps} {values}", flush=True
-            )
+        if iteration is None:
+            head = ""
+        elif iteration % args.log_interval == 0 or iteration == args.num_iterations:
+            head = f"iteration {iteration}/{args.num_iterations} "
+        else:
+            return
+        values = " ".join(f"{name}={float(value):.4g}" for name, value in figures.items())
+        print(f"{head}global_step={global_step} SPS={sps} {values}", flush=True)
 
     def log_per_agent(self, prefix: str, global_step: int, **values: torch.Tensor) -> None:
-        """Log each (N,) tensor of `values` as `{prefix}/{name}/agent_{i}`, one TensorBoard scalar per agent."""
+        """Log each (N,) tensor of `values` as `{prefix}/{name}/agent_{i}`, one TensorBoard scalar per agent.
+
+        NaN entries are not logged: a script marks so an agent with nothing to report (e.g. dead all batch long)."""
         for name, value in values.items():
             for i, item in enumerate(value.tolist()):
-                self.writer.add_scalar(f"{prefix}/{name}/agent_{i}", item, global_step)
+                if item == item:
+                    self.writer.add_scalar(f"{prefix}/{name}/agent_{i}", item, global_step)
 
     def video_recorder(self, env: Any, enabled: bool, interval: int) -> VideoRecorder:
         """Records copy 0's episodes as GIFs (see VideoRecorder); does nothing when not `enabled`."""
@@ -828,7 +895,9 @@ class Run:
         return path
 
     def close(self) -> None:
-        """Flush the log, say where the run's files are, and give Ctrl-C back its default."""
+        """Close the envs `make_env` built, flush the log, say where the run's files are, give Ctrl-C its default."""
+        for env in self.envs:
+            env.close()
         if self.writer is not None:
             self.writer.close()
         if self.last_saved and self.last_saved[0] == self.model_path:

@@ -19,7 +19,8 @@ class NormalizeVectorEnv:
 
     - Observations: every observation the agents act on (after `reset`, after `step`) first updates its agent's
       statistics, then is mapped to `clip((obs - mean) / sqrt(var + 1e-8), -obs_clip, obs_clip)` as float32.
-      `infos["final_obs"]` (the last observation of a finished episode) is normalised too, without updating.
+      `infos["final_obs"]` (the last observation of a finished episode) is normalised too, without updating, by the
+      statistics before this step's update; where a copy did not finish it is the normalised `obs`, as in VectorEnv.
       A step with a non-finite observation does not update them, so the NaN stays where the env put it.
     - Rewards (with `gamma`): divided by the running std of the discounted return, Gymnasium's `NormalizeReward`.
       The team reward is every agent's reward, so the first agent's return gives one scale for all agents.
@@ -60,7 +61,9 @@ class NormalizeVectorEnv:
 
     def step(self, actions: dict[str, Any]) -> tuple:
         obs, rewards, terminations, truncations, infos = self.envs.step(actions)
-        infos = {**infos, "final_obs": self.normalize(infos["final_obs"], update=False)}  # by the stats acted on
+        done = infos["done"]
+        if done.any():  # the finished copies' last observations, by the statistics they were acted on with
+            finished = self.normalize({agent: final[done] for agent, final in infos["final_obs"].items()}, update=False)
         if self.gamma is not None:
             team_reward = rewards[self.envs.agents[0]]
             finite = np.isfinite(team_reward)  # a NaN reward stays in its entry for the script's finite check to name
@@ -69,8 +72,13 @@ class NormalizeVectorEnv:
                 self.return_rms.update(self.discounted_return)
             scale = float(np.sqrt(self.return_rms.var + 1e-8))
             rewards = {agent: reward.astype(np.float32) / np.float32(scale) for agent, reward in rewards.items()}
-            self.discounted_return[infos["done"]] = 0.0
-        return self.normalize(obs, self.update_statistics), rewards, terminations, truncations, infos
+            self.discounted_return[done] = 0.0
+        obs = self.normalize(obs, self.update_statistics)
+        final_obs = {agent: value.copy() for agent, value in obs.items()}  # dense, like VectorEnv's: obs where not done
+        if done.any():
+            for agent, value in finished.items():
+                final_obs[agent][done] = value
+        return obs, rewards, terminations, truncations, {**infos, "final_obs": final_obs}
 
     def statistics(self) -> dict[str, Any]:
         """The running statistics alone, per agent (Gymnasium's RunningMeanStd fields: mean, var, count)."""

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -251,6 +252,21 @@ def test_require_names_the_option_and_fails_nan():
     require(Options, "> 0", "vision")  # an unset optional passes
 
 
+def test_require_a_bound_by_another_option_names_both():
+    class Options:
+        buffer_size, num_envs, total_timesteps, learning_starts = 8, 16, 100, 100
+
+    message = "--buffer-size must be >= --num-envs 16, got 8: a smaller one would overwrite a step's own transitions"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        require(Options, ">= num_envs", "buffer_size", why="a smaller one would overwrite a step's own transitions")
+    with pytest.raises(ValueError, match=r"^--total-timesteps must be > --learning-starts 100, got 100$"):
+        require(Options, "> learning_starts", "total_timesteps")
+    Options.buffer_size = 16
+    require(Options, ">= num_envs", "buffer_size")  # equal passes ">="
+    with pytest.raises(KeyError):
+        require(Options, "=> 0", "buffer_size")  # a condition the function does not know is a bug, not a pass
+
+
 # --- Ctrl-C and the log folder --------------------------------------------------------------------------------------
 
 
@@ -332,3 +348,89 @@ def test_video_recorder_keeps_every_kth_frame_of_a_fast_rendering_env(in_process
     with Image.open(gif) as image:
         assert image.n_frames == 2 and image.info["duration"] == 40  # steps 0 and 4 of the episode
     run.close()
+
+
+# --- timing, progress, per-agent logging, closing -------------------------------------------------------------------
+
+
+class ClosingEnv:
+    """Counts `close` calls: what Run.close must do to every env make_env built."""
+
+    closed = 0
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def test_laps_log_each_phase_and_sps_counts_from_the_first_lap(in_process, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = in_process([*TINY, "--total-timesteps", "20"])
+    run.open()
+    time.sleep(0.3)  # start-up work before the first lap: not counted against the steps per second
+    run.lap()
+    time.sleep(0.05)
+    assert run.timed("env", time.sleep, 0.1) is None and run.timed("env", lambda x: x + 1, 1) == 2
+    time.sleep(0.05)
+    rollout = run.lap("rollout", 20)
+    update = run.lap("update", 20)
+    sps = run.sps(20)
+    assert 0.2 <= rollout < 1.0 and update < 0.1
+    assert 20 / 1.0 < sps <= 20 / 0.2  # the 0.3 s before the first lap are not in it
+    run.close()
+    (folder,) = (tmp_path / "runs").iterdir()
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    logged = {tag: events.Scalars(tag)[0].value for tag in events.Tags()["scalars"]}
+    assert set(logged) == {"perf/rollout_seconds", "perf/env_seconds", "perf/update_seconds"}
+    assert logged["perf/rollout_seconds"] == pytest.approx(rollout, rel=1e-5)
+    assert 0.1 <= logged["perf/env_seconds"] < logged["perf/rollout_seconds"]  # the timed part, summed
+
+
+def test_print_progress_without_iterations_prints_every_call(in_process, capsys):
+    run = in_process([*TINY, "--total-timesteps", "40", "--log-interval", "2"])
+    run.args.num_iterations = 2
+    run.print_progress(1, 20, 5, kl=0.5)  # not a multiple of --log-interval, not the last: silent
+    run.print_progress(None, 20, 5, epsilon=torch.tensor(0.25))
+    run.print_progress(2, 40, 5, kl=0.5)
+    assert capsys.readouterr().out.splitlines() == [
+        "global_step=20 SPS=5 epsilon=0.25",
+        "iteration 2/2 global_step=40 SPS=5 kl=0.5",
+    ]
+
+
+def test_log_per_agent_skips_nan_entries_only(in_process, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = in_process([*TINY, "--total-timesteps", "20"])
+    run.open()
+    run.log_per_agent("dpo", 20, kl=torch.tensor([0.5, float("nan"), 0.0]), beta1=torch.tensor([1.0, 2.0, 3.0]))
+    run.close()
+    (folder,) = (tmp_path / "runs").iterdir()
+    events = EventAccumulator(str(folder))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert tags == {"dpo/kl/agent_0", "dpo/kl/agent_2", *(f"dpo/beta1/agent_{i}" for i in range(3))}
+
+
+def test_close_closes_every_env_make_env_built(in_process):
+    run = in_process([*TINY, "--total-timesteps", "20"])
+    envs, eval_envs = run.make_env(lambda args: ClosingEnv()), run.make_env(lambda args: ClosingEnv())
+    run.open()
+    run.close()
+    assert envs.closed == 1 and eval_envs.closed == 1
+
+
+def test_game_returns_prints_the_sizes_and_returns_the_exact_ends(monkeypatch, tmp_path, capsys):
+    from cleandpo.envs.stochastic_game import StochasticGame
+    from cleandpo.run import game_returns
+
+    monkeypatch.setenv("CLEANDPO_CACHE_DIR", str(tmp_path))
+    game = StochasticGame.generate(seed=3, num_states=5, num_agents=2, num_actions=3)
+    optimal_return, random_return = game_returns(game)
+    assert optimal_return == game.optimal_return()[0] and random_return == game.random_return()
+    assert optimal_return > random_return
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line == f"game: 5 states, 2 agents, 3 actions; optimal return {optimal_return:.2f}, random return " + (
+        f"{random_return:.2f}"
+    )

@@ -141,7 +141,7 @@ def sc2_run(fake_sc2, tmp_path_factory) -> dict:
 def test_sc2_checkpoint_resumes_with_new_episodes_and_evaluates(sc2_run, fake_sc2):
     checkpoint = torch.load(sc2_run["kept"], weights_only=False)
     assert checkpoint["envs"] is None and checkpoint["eval_envs"] is None  # StarCraft II cannot save a game
-    assert checkpoint["args"]["backend_used"] == "sc2" and checkpoint["global_step"] == 20
+    assert checkpoint["args"]["backend"] == "sc2" and checkpoint["global_step"] == 20
 
     result = sc2_run["resumed"]
     assert result.returncode == 0, result.stderr[-3000:]

@@ -28,7 +28,7 @@ import pytest
 import torch
 from scripts_support import ALGOS, load_script, scalars
 
-from cleandpo.run import check_script_args
+from cleandpo.run import RESUME_MAY_CHANGE, check_script_args, resume_args
 
 SCRIPTS = ("dpo_smac", "ippo_smac")
 needs_jaxmarl = pytest.mark.skipif(
@@ -194,7 +194,7 @@ def test_copied_out_script_trains_logs_and_saves(script, runs):
 
     checkpoint = torch.load(run.checkpoint, weights_only=False)
     assert checkpoint["global_step"] == 2 * ITERATION and checkpoint["args"]["map_name"] == "2s3z"
-    assert checkpoint["args"]["backend_used"] == "smax" and checkpoint["script"] == f"{script}.py"
+    assert checkpoint["args"]["backend"] == "smax" and checkpoint["script"] == f"{script}.py"
     agents = load_script(script).Agents(5, 127, 10, hidden=128)  # SMAX 2s3z: 5 agents, 127 observations, 10 actions
     agents.load_state_dict(checkpoint["agents"])
 
@@ -245,8 +245,8 @@ def test_bad_arguments_fail_before_any_work(tmp_path):
         ("dpo_smac", {"eval_episodes": 0}, "--eval-episodes must be >= 1, got 0"),
         ("ippo_smac", {"eval_interval": 0}, "--eval-interval must be >= 1, got 0"),
         ("dpo_smac", {"episode_limit": 0}, "--episode-limit must be >= 1"),
-        ("dpo_smac", {"backend": "pysc2"}, "--backend 'pysc2' is not a backend; valid: auto, smax, sc2"),
-        ("ippo_smac", {"backend": "starcraft"}, "--backend 'starcraft' is not a backend; valid: auto, smax, sc2"),
+        ("dpo_smac", {"backend": "pysc2"}, "--backend pysc2: unknown backend 'pysc2'; valid: ['auto', 'smax', 'sc2']"),
+        ("ippo_smac", {"backend": "starcraft"}, "--backend starcraft: unknown backend 'starcraft'; valid: ['auto', "),
         ("ippo_smac", {"num_minibatches": 7}, "--num-minibatches 7 must divide the batch"),
         ("dpo_smac", {"total_timesteps": 99}, "--total-timesteps 99 is less than one iteration"),
         ("ippo_smac", {"gamma": 1.5}, "--gamma must be in [0, 1], got 1.5"),
@@ -276,16 +276,21 @@ def test_check_args_maps_and_backends():
             module.check_args, module.Args(map_name="2s3zz")
         )  # auto: no StarCraft II here, so SMAX's maps apply
     args = module.Args(map_name="8m")
-    check_script_args(module.check_args, args)  # resolves --backend auto into backend_used
-    assert args.backend_used == "smax"
-    # a resumed run (its saved backend_used) must still resolve to the backend it trained on
-    check_script_args(module.check_args, module.Args(map_name="8m", backend_used="smax", resume="saved.cleandpo_model"))
-    with pytest.raises(
-        ValueError, match=re.escape("the run used backend 'sc2', but --backend auto resolves to 'smax'")
-    ):
-        check_script_args(
-            module.check_args, module.Args(map_name="8m", backend_used="sc2", resume="saved.cleandpo_model")
-        )
+    check_script_args(module.check_args, args)  # resolves --backend auto into the backend that runs
+    assert args.backend == "smax"  # the args a checkpoint keeps: a resumed run plays on it again
+    check_script_args(module.check_args, args)  # the resolved value passes the checks of a resume
+    assert args.backend == "smax"
+
+
+def test_resume_keeps_the_resolved_backend(monkeypatch, tmp_path):
+    """A run saved on sc2 resumes on sc2 or not at all; typing another --backend on --resume is refused."""
+    module = load_script("dpo_smac")
+    monkeypatch.setenv("SC2PATH", str(tmp_path))  # no StarCraft II here
+    with pytest.raises(ValueError, match=r"--map-name '8m' with --backend sc2: the sc2 backend .* cannot run here"):
+        check_script_args(module.check_args, module.Args(map_name="8m", backend="sc2", resume="saved.cleandpo_model"))
+    checkpoint = {"args": vars(module.Args(map_name="8m", backend="smax")), "script": "dpo_smac.py", "global_step": 0}
+    with pytest.raises(ValueError, match=re.escape("the saved run has --backend 'smax' (not 'auto')")):
+        resume_args(checkpoint, module.Args, {"backend": "auto"}, "saved.cleandpo_model", RESUME_MAY_CHANGE)
 
 
 def test_check_args_sc2_without_starcraft(monkeypatch, tmp_path):

@@ -111,7 +111,7 @@ def test_same_seed_gives_identical_scalars_and_other_seeds_differ(tmp_path):
     ("script", "args", "message"),
     [
         ("dpo_stochastic_game", ["--d-target", "0"], "--d-target must be > 0, got 0.0"),
-        ("iql_stochastic_game", ["--learning-starts", "2000000"], "must exceed --learning-starts"),
+        ("iql_stochastic_game", ["--learning-starts", "2000000"], "must be > --learning-starts 2000000"),
         (
             "ippo_stochastic_game",
             ["--game-path", "/nonexistent/game.npz"],

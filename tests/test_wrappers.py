@@ -40,14 +40,16 @@ def test_observations_and_rewards_are_normalised_as_gymnasium_does_per_agent():
         raw_obs, raw_rewards, _, _, raw_infos = raw_envs.step(actions)
         obs, rewards, _, _, infos = wrapped.step(actions)
         for a in raw_envs.agents:
-            mean, var = running_stats(np.concatenate(seen[a]))  # the statistics the final observation meets
+            mean, var = running_stats(np.concatenate(seen[a]))  # the statistics a finished episode's last obs meets
             expected_final = np.clip((raw_infos["final_obs"][a] - mean) / np.sqrt(var + 1e-8), -CLIP, CLIP)
-            np.testing.assert_allclose(infos["final_obs"][a], expected_final, rtol=1e-3, atol=1e-3)
             seen[a].append(raw_obs[a])
             mean, var = running_stats(np.concatenate(seen[a]))
             expected = np.clip((raw_obs[a] - mean) / np.sqrt(var + 1e-8), -CLIP, CLIP)
             assert obs[a].dtype == np.float32
             np.testing.assert_allclose(obs[a], expected, rtol=1e-3, atol=1e-3)
+            done = raw_infos["done"]  # final_obs: the finished copies' last obs; elsewhere obs itself, as in VectorEnv
+            np.testing.assert_allclose(infos["final_obs"][a][done], expected_final[done], rtol=1e-3, atol=1e-3)
+            np.testing.assert_array_equal(infos["final_obs"][a][~done], obs[a][~done])
         discounted = discounted * GAMMA + raw_rewards["agent_0"]
         returns_seen.append(discounted.copy())
         scale = np.sqrt(running_stats(np.concatenate(returns_seen))[1] + 1e-8)
