@@ -293,8 +293,7 @@ class LoopedParallelEnv(BatchedEnv):
             self._seed_rng = np.random.default_rng(seed)
         infos_per_env: list[dict] = [{} for _ in self.envs]
         for i in np.flatnonzero(env_mask):
-            copy_seed = int(self._seed_rng.integers(2**31 - 1))
-            self._last_obs[i], infos_per_env[i] = self.envs[i].reset(seed=copy_seed)
+            self._last_obs[i], infos_per_env[i] = self.envs[i].reset(seed=int(self._seed_rng.integers(2**31 - 1)))
         return self._stack_obs(), stack_agent_infos(infos_per_env, env_mask, self.possible_agents, self.action_space)
 
     def _step(self, actions):

@@ -396,8 +396,7 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
         infos_per_env: list[dict] = [{} for _ in self.envs]
         obs = self._obs.copy()  # arrays handed out earlier (e.g. as final_obs) must not change
         for i in np.flatnonzero(env_mask):
-            copy_seed = int(self._seed_rng.integers(2**31 - 1))
-            state, info = self.envs[i].gym_env.reset(seed=copy_seed)
+            state, info = self.envs[i].gym_env.reset(seed=int(self._seed_rng.integers(2**31 - 1)))  # as Looped's
             self.envs[i]._after_reset(state)
             obs[i] = self._observation_row(self.envs[i], state)
             infos_per_env[i] = {self.possible_agents[0]: info}
@@ -517,8 +516,7 @@ def _check_categories(what: str, level: Any, valid: Sequence[str], scenario: str
 def _state_blocks(unwrapped: Any, state_dim: int) -> dict[str, tuple[int, int]]:
     """Where each MuJoCo data array sits in the v5 observation: name -> (start, first flat element it holds); each
     block is the tail of its array (v5's ``observation_structure`` sizes), {} for a layout that does not add up."""
-    structure = getattr(unwrapped, "observation_structure", None)
-    if not structure:
+    if not (structure := getattr(unwrapped, "observation_structure", None)):
         return {}
     blocks, start = {}, 0
     for name, size in structure.items():

@@ -218,7 +218,10 @@ class MPEEnv(BatchedEnv):
         apart = dist > 0
         magnitude = np.where(apart, CONTACT_FORCE * penetration / np.where(apart, dist, 1.0), 0.0)
         # each pair pushes i by +f and j by -f: sum with the signed pair-agent incidence
-        return np.stack([np.sum((magnitude * d)[:, None, :] * self._pair_sign, axis=-1) for d in (dx, dy)], axis=-1)
+        force = np.empty_like(self.positions)
+        force[..., 0] = np.sum((magnitude * dx)[:, None, :] * self._pair_sign, axis=-1)
+        force[..., 1] = np.sum((magnitude * dy)[:, None, :] * self._pair_sign, axis=-1)
+        return force
 
     def _step(self, actions: dict[str, np.ndarray]):
         action_index = np.stack([actions[a] for a in self.possible_agents], axis=1)  # (E, N)
