@@ -372,6 +372,7 @@ class BatchedMaMuJoCo(LoopedParallelEnv):
         rendering = {key: kwargs.pop(key) for key in ("render_mode", "width", "height") if key in kwargs}
         make = functools.partial(MaMuJoCoEnv, scenario, agent_conf, agent_obsk, **kwargs)
         super().__init__([functools.partial(make, **rendering)] + [make] * (num_envs - 1))
+        self.copies = self.envs  # the copies' name before BatchedMaMuJoCo became a LoopedParallelEnv
         first = self.envs[0]
         self.state_space = first.state_space
         self._full_state = first.observation_mode == "full_state"
