@@ -19,6 +19,8 @@ OBS_CLIP = 10.0  # normalised observations beyond 10 standard deviations are out
 class Args(ExperimentArgs):
     """Options of this script; the experiment block (seed, track, save_model, resume, ...) is ExperimentArgs'."""
 
+    compile: bool = True
+    """fuse each minibatch's loss and its backward with `torch.compile` (after 20-60 s); `--no-compile` runs eagerly"""
     capture_video: bool = False
     """whether to record episodes of env copy 0 as GIFs into `videos/{run_name}` (and to wandb when tracking)"""
     video_interval: int = 50
@@ -195,6 +197,29 @@ def ppo_policy_loss(ratio: Tensor, advantages: Tensor, clip_coef: float) -> Tens
     return torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)).mean(0)
 
 
+def minibatch_loss(
+    agents: Agents, args: Args, obs: Tensor, actions: Tensor, old_means: Tensor, old_logstd: Tensor,
+    old_logprobs: Tensor, advantages: Tensor, returns: Tensor
+) -> tuple[Tensor, ...]:  # fmt: skip
+    """The agents' losses summed (disjoint parameters: each gets its own gradient), and what is logged; one function
+    so that `torch.compile` fuses its elementwise work. Inputs (batch, N, ...), the old log-std (N, A)."""
+    new_mean, new_logstd = agents.get_mean_logstd(obs)
+    newvalue = agents.get_value(obs)
+    logratio = gaussian_logprob(actions, new_mean, new_logstd, agents.action_mask) - old_logprobs
+    ratio = logratio.exp()
+    approx_kl = ((ratio - 1) - logratio).detach().mean()  # calculate approx_kl http://joschu.net/blog/kl-approx.html
+    clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean(0)) / (advantages.std(0) + 1e-8)
+    # policy and value losses, per agent
+    kl = gaussian_kl(old_means, old_logstd, new_mean, new_logstd, agents.action_mask)
+    pg_loss, mb_kl = ppo_policy_loss(ratio, advantages, args.clip_coef), kl.detach().mean(0)
+    v_loss = 0.5 * ((newvalue - returns) ** 2).mean(0)
+    entropy_loss = gaussian_entropy(new_logstd, agents.action_mask).mean(0)
+    loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
+    return loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl, clipfrac
+
+
 if __name__ == "__main__":
     run = Run(Args, check_args, __file__)  # command line, --resume, checks, seeding
     args = run.args
@@ -207,8 +232,7 @@ if __name__ == "__main__":
     # env setup
     envs = run.make_env(make_env)
     writer = run.open()  # the run's folder under runs/, TensorBoard, wandb when tracking
-    agent_ids = envs.agents
-    num_agents = len(agent_ids)
+    agent_ids, num_agents = envs.agents, len(envs.agents)
     obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in agent_ids]
     action_sizes = [envs.single_action_spaces[a].shape[0] for a in agent_ids]
     obs_size, action_size = max(obs_sizes), max(action_sizes)
@@ -217,6 +241,7 @@ if __name__ == "__main__":
     actor_params = list(agents.actor_mean.parameters()) + [agents.actor_logstd]
     critic_params = list(agents.critic.parameters())
     optimizer = torch.optim.Adam(actor_params + critic_params, lr=args.learning_rate, eps=1e-5, fused=True)
+    compute_loss = torch.compile(minibatch_loss) if args.compile else minibatch_loss
     stateful = dict(agents=agents, optimizer=optimizer, envs=envs)
 
     # ALGO Logic: storage setup, axes (step, env, agent, ...); agents' smaller obs and actions are zero-padded
@@ -292,8 +317,7 @@ if __name__ == "__main__":
         # bootstrap value if not done
         with torch.no_grad():
             next_value = agents.get_value(next_obs)
-            advantages = torch.zeros_like(rewards)
-            lastgaelam = 0
+            advantages, lastgaelam = torch.zeros_like(rewards), 0
             for t in reversed(range(args.num_steps)):
                 nextnonterminal = 1.0 - (next_done if t == args.num_steps - 1 else dones[t + 1])
                 nextvalues = next_value if t == args.num_steps - 1 else values[t + 1]
@@ -314,30 +338,11 @@ if __name__ == "__main__":
             np.random.shuffle(b_inds)  # one permutation of time-steps, applied within each agent's own samples
             for start in range(0, args.batch_size, args.minibatch_size):
                 mb_inds = b_inds[start : start + args.minibatch_size]
-                new_mean, new_logstd = agents.get_mean_logstd(b_obs[mb_inds])
-                newvalue = agents.get_value(b_obs[mb_inds])
-                newlogprob = gaussian_logprob(b_actions[mb_inds], new_mean, new_logstd, agents.action_mask)
-                logratio = newlogprob - b_logprobs[mb_inds]
-                ratio = logratio.exp()
-
-                with torch.no_grad():  # calculate approx_kl http://joschu.net/blog/kl-approx.html
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
-
-                mb_advantages = b_advantages[mb_inds]
-                if args.norm_adv:
-                    mb_advantages = (mb_advantages - mb_advantages.mean(0)) / (mb_advantages.std(0) + 1e-8)
-
-                # policy and value losses, per agent
-                kl = gaussian_kl(b_means[mb_inds], b_old_logstd, new_mean, new_logstd, agents.action_mask)
-                pg_loss, mb_kl = ppo_policy_loss(ratio, mb_advantages, args.clip_coef), kl.detach().mean(0)
-                v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean(0)
-
-                # agents' losses are summed: their parameters are disjoint, so each gets only its own gradient
-                entropy_loss = gaussian_entropy(new_logstd, agents.action_mask).mean(0)
-                loss = (pg_loss - args.ent_coef * entropy_loss).sum() + v_loss.sum()
+                loss, pg_loss, v_loss, entropy_loss, approx_kl, mb_kl, clipfrac = compute_loss(
+                    agents, args, b_obs[mb_inds], b_actions[mb_inds], b_means[mb_inds], b_old_logstd,
+                    b_logprobs[mb_inds], b_advantages[mb_inds], b_returns[mb_inds])  # fmt: skip
+                clipfracs += [clipfrac.item()]
                 check_finite("loss", loss, iteration, global_step)
-
                 optimizer.zero_grad()
                 loss.backward()
                 actor_norms = clip_grad_norm_per_agent(actor_params, args.max_grad_norm)

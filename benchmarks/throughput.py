@@ -57,7 +57,9 @@ CONFIGS = [
     Config("game", "ippo_stochastic_game", ("--total-timesteps", "24000"), 5),
     Config("game", "ippo_stochastic_game", ("--total-timesteps", "24000", "--no-compile"), 3),
     Config("mamujoco", "dpo_mamujoco", ("--total-timesteps", "16384"), 4),
+    Config("mamujoco", "dpo_mamujoco", ("--total-timesteps", "16384", "--no-compile"), 2),
     Config("mamujoco", "ippo_mamujoco", ("--total-timesteps", "16384"), 4),
+    Config("mamujoco", "ippo_mamujoco", ("--total-timesteps", "16384", "--no-compile"), 2),
     Config("smac", "dpo_smac", ("--total-timesteps", "19200"), 2),
     Config("smac", "ippo_smac", ("--total-timesteps", "19200"), 2),
 ]

@@ -1,4 +1,4 @@
-"""The `torch.compile` path of the MPE and stochastic-game scripts (their default) against the eager one
+"""The `torch.compile` path of the MPE, stochastic-game and MaMuJoCo scripts (their default) against the eager one
 (`--no-compile`): the same loss, the same gradients and the same short curve, to rounding. Other script tests run
 eagerly (TORCH_COMPILE_DISABLE=1, set in tests/conftest.py)."""
 
@@ -18,12 +18,17 @@ SHORT_RUNS = {  # three iterations each
     "dpo_stochastic_game": [*SHORT_RUN, "--num-states", "5", "--num-steps", "20", "--total-timesteps", "240"],
     "ippo_stochastic_game": [*SHORT_RUN, "--num-states", "5", "--num-steps", "20", "--total-timesteps", "240"],
 }
+MAMUJOCO_SHORT_RUN = ["--num-envs", "2", "--num-steps", "16", "--episode-length", "8", "--hidden-size", "32", "--seed", "3"]
+SHORT_RUNS["dpo_mamujoco"] = [*MAMUJOCO_SHORT_RUN, "--total-timesteps", "96"]
+SHORT_RUNS["ippo_mamujoco"] = [*MAMUJOCO_SHORT_RUN, "--total-timesteps", "96"]
 SCRIPTS = list(SHORT_RUNS)
 
 
 def minibatch(module, seed: int = 0):
     """Agents, Args and one synthetic minibatch (batch, agents, ...): 3 agents, 14 observations, 5 actions."""
     torch.manual_seed(seed)
+    if hasattr(module, "gaussian_kl"):
+        return gaussian_minibatch(module)
     num_agents, obs_size, num_actions, batch = 3, 14, 5, 64
     args = module.Args(hidden_size=32, ent_coef=0.01)
     agents = module.Agents(num_agents, obs_size, num_actions, args.hidden_size)
@@ -33,6 +38,26 @@ def minibatch(module, seed: int = 0):
     actions = torch.distributions.Categorical(logits=old_logprobs).sample()
     advantages, returns = torch.randn(batch, num_agents), torch.randn(batch, num_agents)
     inputs = [obs, old_logprobs, actions, advantages, returns]
+    if hasattr(module, "dpo_policy_loss"):
+        inputs += [torch.tensor([0.5, 0.01, 2.0]), torch.tensor([0.1, 1.0, 0.01])]  # beta1, beta2 per agent
+    return agents, args, inputs
+
+
+def gaussian_minibatch(module):
+    """The MaMuJoCo scripts' minibatch: agents of different observation (6, 8, 5) and action (2, 3, 1) sizes,
+    zero-padded as the scripts pad them, actions drawn from an old policy a little away from the current one."""
+    obs_sizes, action_sizes, batch = [6, 8, 5], [2, 3, 1], 64
+    args = module.Args(hidden_size=32, ent_coef=0.01)
+    agents = module.Agents(obs_sizes, action_sizes, args.hidden_size)
+    obs = torch.randn(batch, 3, max(obs_sizes)) * (torch.arange(max(obs_sizes)) < torch.tensor(obs_sizes)[:, None])
+    mask = agents.action_mask
+    with torch.no_grad():
+        old_means = agents.get_mean_logstd(obs)[0] + 0.3 * torch.randn(batch, 3, max(action_sizes)) * mask
+    old_logstd = 0.2 * torch.randn(3, max(action_sizes)) * mask
+    actions = (old_means + old_logstd.exp() * torch.randn_like(old_means)) * mask
+    old_logprobs = module.gaussian_logprob(actions, old_means, old_logstd.expand_as(old_means), mask)
+    advantages, returns = torch.randn(batch, 3), torch.randn(batch, 3)
+    inputs = [obs, actions, old_means, old_logstd, old_logprobs, advantages, returns]
     if hasattr(module, "dpo_policy_loss"):
         inputs += [torch.tensor([0.5, 0.01, 2.0]), torch.tensor([0.1, 1.0, 0.01])]  # beta1, beta2 per agent
     return agents, args, inputs
@@ -56,7 +81,7 @@ def test_compiled_loss_and_gradients_match_eager(script):
     for eager, compiled in zip(eager_out, compiled_out, strict=True):
         torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-6)
     for eager, compiled in zip(eager_grads, compiled_grads, strict=True):
-        assert eager.abs().max() > 0  # every parameter gets a gradient
+        assert eager.abs().max() > 0  # every parameter gets a gradient (MaMuJoCo's padding: zero, in both)
         torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-6)
 
 

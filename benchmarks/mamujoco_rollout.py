@@ -1,0 +1,139 @@
+"""Where dpo_mamujoco.py's rollout time goes, and how close to its arithmetic limit the family can get at all.
+
+issue 17 asks every family for 55% of its update's arithmetic limit (docs/throughput.md). On MaMuJoCo the
+rollout steps MuJoCo, which no change to the update removes. This times, per rollout step of the script's defaults
+(8 copies, one torch thread), interleaved over rounds:
+- `physics`: 8 raw Gymnasium v5 envs of the same robot stepped in a Python loop (MuJoCo and Gymnasium's own
+  observation and reward): the floor of any rollout in one process;
+- `env layer`: the script's own `make_env` (our partition into agents, VectorEnv, NormalizeVectorEnv), stepped with
+  the same actions: physics plus our wrappers;
+- `policy`: the script's own `Agents` acting on a batch of 8 (mean, sample, log-probability, value), as its rollout
+  does.
+Then, with this machine's rate of batched matrix products at the update's shape, the update's time at exactly that
+rate (`update at limit`) and the best fraction of the limit a run could reach if its update ran at that rate and its
+rollout cost only the physics, or only the present rollout:
+
+    best of limit = update at limit / (rollout + update at limit)
+
+    python benchmarks/mamujoco_rollout.py [--tasks HalfCheetah:3x2 Humanoid:17x1] [--rounds 5] [--steps 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+from mpe_update import matmul_gflops
+
+ALGOS = Path(__file__).resolve().parents[1] / "algos"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("dpo_mamujoco", ALGOS / "dpo_mamujoco.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["dpo_mamujoco"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def measure(task: str, rounds: int, steps: int) -> dict[str, float]:
+    """Median seconds per rollout step of each part, and the update's FLOP per joint step and product rate."""
+    script = load_script()
+    robot, conf = task.split(":")
+    args = script.Args(env_id=robot, agent_conf=conf)
+    envs = script.make_env(args)
+    agent_ids = envs.agents
+    obs_sizes = [envs.single_observation_spaces[a].shape[0] for a in agent_ids]
+    action_sizes = [envs.single_action_spaces[a].shape[0] for a in agent_ids]
+    agents = script.Agents(obs_sizes, action_sizes, args.hidden_size)
+    raw = [gymnasium.make(f"{robot}-v5") for _ in range(args.num_envs)]
+    for index, env in enumerate(raw):
+        env.reset(seed=index)
+    envs.reset(seed=0)
+    rng = np.random.default_rng(0)
+    joint_actions = rng.uniform(-1, 1, (steps, args.num_envs, raw[0].action_space.shape[0])).astype(np.float32)
+    offsets = np.cumsum([0, *action_sizes])
+    split = [{a: acts[:, offsets[i] : offsets[i + 1]] for i, a in enumerate(agent_ids)} for acts in joint_actions]
+    obs = torch.zeros(args.num_envs, len(agent_ids), max(obs_sizes))
+
+    def physics() -> None:
+        for acts in joint_actions:
+            for env, action in zip(raw, acts, strict=True):
+                _, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    env.reset()
+
+    def env_layer() -> None:
+        for acts in split:
+            envs.step(acts)
+
+    def policy() -> None:
+        for _ in range(steps):
+            with torch.no_grad():
+                mean, logstd = agents.get_mean_logstd(obs)
+                action = (mean + logstd.exp() * torch.randn_like(mean)) * agents.action_mask
+                agents.get_value(obs)
+                script.gaussian_logprob(action, mean, logstd, agents.action_mask)
+                action.numpy()
+
+    timings: dict[str, list[float]] = {"physics": [], "env layer": [], "policy": []}
+    parts_run = {"physics": physics, "env layer": env_layer, "policy": policy}
+    for round_index in range(rounds + 1):  # the first round warms up
+        order = list(parts_run) if round_index % 2 else list(parts_run)[::-1]
+        for name in order:
+            start = time.perf_counter()
+            parts_run[name]()
+            if round_index:
+                timings[name].append((time.perf_counter() - start) / steps)
+    weights = [p for n, p in agents.named_parameters() if n.endswith("weight") and p.dim() == 3]
+    flop_per_step = 3 * 2 * sum(w.numel() for w in weights) * args.update_epochs
+    batch = args.num_envs * args.num_steps // args.num_minibatches
+    rate = matmul_gflops(len(agent_ids), batch, args.hidden_size, args.hidden_size, 1.0) * 1e9
+    return {
+        **{name: float(np.median(values)) for name, values in timings.items()},
+        "num_envs": args.num_envs,
+        "num_steps": args.num_steps,
+        "flop/step": flop_per_step,
+        "rate": rate,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=["HalfCheetah:3x2", "Humanoid:17x1"], help="ROBOT:AGENT_CONF")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds; medians are printed")
+    parser.add_argument("--steps", type=int, default=256, help="rollout steps per part per round")
+    args = parser.parse_args()
+    if args.rounds < 1 or args.steps < 1:
+        parser.error(f"--rounds and --steps must be >= 1, got {args.rounds} and {args.steps}")
+    warnings.filterwarnings("ignore", category=UserWarning)
+    torch.set_num_threads(1)
+    print(
+        f"{'task':<16}{'physics ms':>11}{'env layer ms':>13}{'policy ms':>10}{'rollout s/iter':>15}"
+        f"{'MFLOP/step':>11}{'GFLOP/s':>8}{'update at limit s':>18}{'best of limit: physics only':>28}"
+        f"{'with this rollout':>18}"
+    )
+    for task in args.tasks:
+        m = measure(task, args.rounds, args.steps)
+        per_iteration = m["num_steps"]  # rollout steps per iteration, each of num_envs copies
+        rollout = (m["env layer"] + m["policy"]) * per_iteration
+        physics = m["physics"] * per_iteration
+        update_at_limit = m["num_envs"] * m["num_steps"] * m["flop/step"] / m["rate"]
+        print(
+            f"{task:<16}{m['physics'] * 1e3:>11.2f}{m['env layer'] * 1e3:>13.2f}{m['policy'] * 1e3:>10.2f}"
+            f"{rollout:>15.3f}{m['flop/step'] / 1e6:>11.1f}{m['rate'] / 1e9:>8.0f}{update_at_limit:>18.3f}"
+            f"{update_at_limit / (physics + update_at_limit):>28.0%}{update_at_limit / (rollout + update_at_limit):>18.0%}"
+        )
+    print(f"load average {os.getloadavg()[0]:.1f}; {os.cpu_count()} CPUs")
+
+
+if __name__ == "__main__":
+    main()
