@@ -130,7 +130,8 @@ def main() -> None:
         print(
             f"{task:<16}{m['physics'] * 1e3:>11.2f}{m['env layer'] * 1e3:>13.2f}{m['policy'] * 1e3:>10.2f}"
             f"{rollout:>15.3f}{m['flop/step'] / 1e6:>11.1f}{m['rate'] / 1e9:>8.0f}{update_at_limit:>18.3f}"
-            f"{update_at_limit / (physics + update_at_limit):>28.0%}{update_at_limit / (rollout + update_at_limit):>18.0%}"
+            f"{update_at_limit / (physics + update_at_limit):>28.0%}"
+            f"{update_at_limit / (rollout + update_at_limit):>18.0%}"
         )
     print(f"load average {os.getloadavg()[0]:.1f}; {os.cpu_count()} CPUs")
 

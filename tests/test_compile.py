@@ -18,8 +18,8 @@ SHORT_RUNS = {  # three iterations each
     "dpo_stochastic_game": [*SHORT_RUN, "--num-states", "5", "--num-steps", "20", "--total-timesteps", "240"],
     "ippo_stochastic_game": [*SHORT_RUN, "--num-states", "5", "--num-steps", "20", "--total-timesteps", "240"],
 }
-MAMUJOCO_SHORT_RUN = ["--num-envs", "2", "--num-steps", "16", "--episode-length", "8", "--hidden-size", "32", "--seed", "3"]
-SHORT_RUNS["dpo_mamujoco"] = [*MAMUJOCO_SHORT_RUN, "--total-timesteps", "96"]
+MAMUJOCO_SHORT_RUN = ["--num-envs", "2", "--num-steps", "16", "--episode-length", "8", *SHORT_RUN[4:]]
+SHORT_RUNS["dpo_mamujoco"] = [*MAMUJOCO_SHORT_RUN, "--total-timesteps", "96"]  # three iterations of 2 x 16 steps
 SHORT_RUNS["ippo_mamujoco"] = [*MAMUJOCO_SHORT_RUN, "--total-timesteps", "96"]
 SCRIPTS = list(SHORT_RUNS)
 
