@@ -24,27 +24,15 @@ rollout cost only the physics, or only the present rollout:
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
-import sys
 import time
 import warnings
-from pathlib import Path
 
 import gymnasium
 import numpy as np
 import torch
+from mpe_training import _load
 from mpe_update import matmul_gflops
-
-ALGOS = Path(__file__).resolve().parents[1] / "algos"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("dpo_mamujoco", ALGOS / "dpo_mamujoco.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["dpo_mamujoco"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def make_update(script, args, obs_sizes: list[int], action_sizes: list[int], compiled: bool):
@@ -84,7 +72,7 @@ def make_update(script, args, obs_sizes: list[int], action_sizes: list[int], com
 
 def measure(task: str, rounds: int, steps: int) -> dict[str, float]:
     """Median seconds per rollout step of each part, and the update's FLOP per joint step and product rate."""
-    script = load_script()
+    script = _load("dpo_mamujoco")  # the script as a module, registered by name for torch.compile
     robot, conf = task.split(":")
     args = script.Args(env_id=robot, agent_conf=conf)
     envs = script.make_env(args)
