@@ -7,6 +7,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from cleandpo.envs import mamujoco
+from cleandpo.nn import agent_matmul
 from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, require, require_choice
 from cleandpo.vector import VectorEnv
 from cleandpo.wrappers import NormalizeVectorEnv
@@ -133,7 +134,7 @@ class AgentLinear(nn.Module):
             torch.nn.init.orthogonal_(agent_weight[:n_in, :n_out].T, std)
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+        return agent_matmul(x, self.weight, self.bias)  # x @ weight + bias, products oriented for speed
 
 
 def agent_mlp(in_sizes: list[int], hidden: int, out_sizes: list[int], head_std: float) -> nn.Sequential:

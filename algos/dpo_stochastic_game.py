@@ -7,6 +7,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from cleandpo.envs import stochastic_game
+from cleandpo.nn import agent_matmul
 from cleandpo.run import ExperimentArgs, Run, check_finite, clip_grad_norm_per_agent, game_returns, require
 from cleandpo.vector import VectorEnv
 
@@ -113,7 +114,7 @@ class AgentLinear(nn.Module):
             torch.nn.init.orthogonal_(agent_weight.T, std)
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+        return agent_matmul(x, self.weight, self.bias)  # x @ weight + bias, products oriented for speed
 
 
 def agent_mlp(num_agents: int, in_features: int, hidden: int, out_features: int, head_std: float) -> nn.Sequential:
