@@ -15,15 +15,19 @@ from torch import Tensor
 NARROW = 16
 
 
+def _product(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    if weight.shape[-1] < NARROW:  # (weight^T x^T)^T: the result's long axis is the batch
+        return torch.baddbmm(bias.unsqueeze(-1), weight.mT, x.mT).mT.contiguous()
+    return torch.baddbmm(bias.unsqueeze(-2), x, weight)
+
+
 class _AgentMatmul(torch.autograd.Function):
     """y = x @ weight + bias per agent, with forward and backward products oriented so that no result is narrow."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         ctx.save_for_backward(x, weight)
-        if weight.shape[-1] < NARROW:  # (weight^T x^T)^T: the result's long axis is the batch
-            return torch.baddbmm(bias.unsqueeze(-1), weight.mT, x.mT).mT.contiguous()
-        return torch.baddbmm(bias.unsqueeze(-2), x, weight)
+        return _product(x, weight, bias)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
@@ -54,4 +58,6 @@ def agent_matmul(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
             f"agent_matmul: x {tuple(x.shape)}, weight {tuple(weight.shape)} and bias {tuple(bias.shape)} do not "
             "fit as (N, batch, in), (N, in, out) and (N, out)"
         )
+    if not torch.is_grad_enabled():  # the rollout's forward passes: no graph to record, so no autograd.Function
+        return _product(x, weight, bias)
     return _AgentMatmul.apply(x, weight, bias)
