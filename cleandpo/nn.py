@@ -3,8 +3,8 @@ that BLAS runs fast. What a script's `AgentLinear` computes is plain `x @ weight
 
 Why: CPU BLAS (MKL, OpenBLAS) runs a product whose result has few columns (an actor head with 5 actions, a critic
 with 1 output) 3 to 15 times slower than the same product transposed, and autograd's backward of `torch.baddbmm`
-computes the weight gradient as exactly such a product. On `dpo_mpe.py`'s default update the heads cost as much as a
-128x128 layer; in the transposed orientation they cost a tenth of it (`benchmarks/agent_matmul.py`)."""
+computes the weight gradient as exactly such a product. On `dpo_mpe.py`'s default update the two heads took about 45 ms
+of 285 for 1% of its arithmetic; transposed, about 12 ms (`benchmarks/agent_matmul.py`, docs/throughput.md)."""
 
 from __future__ import annotations
 
