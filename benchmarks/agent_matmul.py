@@ -3,7 +3,7 @@
 
 For each family's default shapes (agents, minibatch, observation, hidden, actions) it times one update epoch's
 arithmetic of the networks: every agent's actor (obs -> hidden -> hidden -> actions) and critic (-> 1), forward and
-backward, the two implementations alternating, one thread; then each layer's share. Medians in ms.
+backward, the two implementations alternating, one thread. Medians in ms, and the speed-up.
 
     python benchmarks/agent_matmul.py [--repeats 30]
 """
