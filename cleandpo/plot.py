@@ -48,19 +48,27 @@ def load_curves(
     tasks: list[str] | None = None,
     algos: list[str] | None = None,
     rename: dict[str, str] | None = None,
+    seeds: list[int] | None = None,
 ) -> Curves:
-    """Every run's (steps, values) of `metric` under `root`, optionally only some tasks and algorithms, relabelled."""
+    """Every run's (steps, values) of `metric` under `root`, optionally only some tasks, algorithms, seeds; relabelled.
+
+    `seeds` keeps a page's table at the seeds it was written with after more seeds land; an algorithm that lacks some
+    of them is kept with the ones it has.
+    """
     files = run_files(root)
     if not files:
         raise FileNotFoundError(f"no <task>/<algo>/seed_<n>/scalars.csv or <task>/<algo>/seed_<n>.csv.gz under {root}")
     for what, wanted, found in (("task", tasks, {k[0] for k in files}), ("algo", algos, {k[1] for k in files})):
         if unknown := sorted(set(wanted or []) - found):
             raise ValueError(f"--{what}s {', '.join(unknown)}: not under {root}; there: {', '.join(sorted(found))}")
+    if unknown := sorted(set(seeds or []) - {k[2] for k in files}):
+        there = ", ".join(map(str, sorted({k[2] for k in files})))
+        raise ValueError(f"--seeds {', '.join(map(str, unknown))}: no such run under {root}; seeds there: {there}")
     if unknown := sorted(set(rename or {}) - {k[1] for k in files}):
         raise ValueError(f"--rename {', '.join(unknown)}: no such algorithm under {root}")
     curves: Curves = defaultdict(lambda: defaultdict(dict))
     for (task, algo, seed), path in files.items():
-        if (tasks and task not in tasks) or (algos and algo not in algos):
+        if (tasks and task not in tasks) or (algos and algo not in algos) or (seeds and seed not in seeds):
             continue
         run = results.read_run(path)
         if metric not in run:
@@ -309,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", nargs="*", default=[], help="'TASK=LOW,HIGH' to normalise the table")
     parser.add_argument("--tasks", nargs="+", help="only these tasks (folder names)")
     parser.add_argument("--algos", nargs="+", help="only these algorithms (folder names)")
+    parser.add_argument("--seeds", nargs="+", type=int, help="only these seeds (each algorithm keeps those it has)")
     parser.add_argument("--rename", nargs="+", default=[], help="'OLD=NEW': an algorithm's label in figure and table")
     parser.add_argument("--aggregate", action="store_true", help="add each algorithm's IQM over all tasks and seeds")
     parser.add_argument("--compare", nargs=2, metavar=("X", "Y"), help="add P(X's final score > Y's), with its CI")
@@ -323,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         references = parse_references(args.reference)
         renames = parse_renames(args.rename)
-        curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames)
+        curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames, args.seeds)
         hline = parse_hlines(args.hline, sorted(curves))
         if unknown := sorted(set(references) - set(curves)):
             raise ValueError(f"--reference {', '.join(unknown)}: not a task here; tasks: {', '.join(sorted(curves))}")

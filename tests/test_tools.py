@@ -245,6 +245,18 @@ def test_filters_and_renames_pick_and_relabel_runs(tmp_path):
     assert set(curves["spread"]) == {"d_target 0.1", "IPPO"}
 
 
+def test_seeds_filter_keeps_a_table_at_its_seeds(tmp_path):
+    for seed, final in enumerate([1.0, 2.0, 3.0, 100.0], 1):
+        write_run(tmp_path, "spread", "DPO", seed, [final])
+    for seed in (1, 2):
+        write_run(tmp_path, "spread", "IPPO", seed, [0.0])
+    curves = plot.load_curves(tmp_path, "charts/episodic_return", seeds=[1, 2, 3])
+    assert sorted(curves["spread"]["DPO"]) == [1, 2, 3] and sorted(curves["spread"]["IPPO"]) == [1, 2]
+    assert plot.final_scores(curves)["spread"]["DPO"].mean() == pytest.approx(2.0)  # seed 4's 100 left out
+    with pytest.raises(ValueError, match="--seeds 7: no such run under .*; seeds there: 1, 2, 3, 4"):
+        plot.load_curves(tmp_path, "charts/episodic_return", seeds=[1, 7])
+
+
 @pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
 def test_evaluate_a_real_checkpoint(script, tmp_path):
     from cleandpo import evaluate
