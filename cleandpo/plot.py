@@ -49,12 +49,17 @@ def load_curves(
     algos: list[str] | None = None,
     rename: dict[str, str] | None = None,
     seeds: list[int] | None = None,
+    until: int | None = None,
 ) -> Curves:
     """Every run's (steps, values) of `metric` under `root`, optionally only some tasks, algorithms, seeds; relabelled.
 
     `seeds` keeps a page's table at the seeds it was written with after more seeds land; an algorithm that lacks some
-    of them is kept with the ones it has.
+    of them is kept with the ones it has. `until` cuts every run at that global step, so that runs of different
+    lengths are scored at one budget (a 6M-step run's first 3M against 3M-step runs); a run that stops short of it is
+    an error, not a silently earlier score.
     """
+    if until is not None and until <= 0:
+        raise ValueError(f"--until must be a positive global step, got {until}")
     files = run_files(root)
     if not files:
         raise FileNotFoundError(f"no <task>/<algo>/seed_<n>/scalars.csv or <task>/<algo>/seed_<n>.csv.gz under {root}")
@@ -74,6 +79,12 @@ def load_curves(
         if metric not in run:
             raise ValueError(f"{path} has no scalar {metric!r}")
         steps, values = run[metric]
+        if until is not None:
+            if steps[-1] < until:
+                raise ValueError(
+                    f"--until {until}: {path} stops at step {int(steps[-1])}; leave it out (--algos, --seeds)"
+                )
+            steps, values = steps[steps <= until], values[steps <= until]
         if not np.all(np.isfinite(values)):
             raise ValueError(f"{path}: {metric!r} holds non-finite values at steps {steps[~np.isfinite(values)][:5]}")
         curves[task][(rename or {}).get(algo, algo)][seed] = (steps, values)
@@ -318,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", nargs="+", help="only these tasks (folder names)")
     parser.add_argument("--algos", nargs="+", help="only these algorithms (folder names)")
     parser.add_argument("--seeds", nargs="+", type=int, help="only these seeds (each algorithm keeps those it has)")
+    parser.add_argument("--until", type=int, help="cut every run at this global step (compare at one budget)")
     parser.add_argument("--rename", nargs="+", default=[], help="'OLD=NEW': an algorithm's label in figure and table")
     parser.add_argument("--aggregate", action="store_true", help="add each algorithm's IQM over all tasks and seeds")
     parser.add_argument("--compare", nargs=2, metavar=("X", "Y"), help="add P(X's final score > Y's), with its CI")
@@ -332,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         references = parse_references(args.reference)
         renames = parse_renames(args.rename)
-        curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames, args.seeds)
+        curves = load_curves(args.root, args.metric, args.tasks, args.algos, renames, args.seeds, args.until)
         hline = parse_hlines(args.hline, sorted(curves))
         if unknown := sorted(set(references) - set(curves)):
             raise ValueError(f"--reference {', '.join(unknown)}: not a task here; tasks: {', '.join(sorted(curves))}")

@@ -257,6 +257,22 @@ def test_seeds_filter_keeps_a_table_at_its_seeds(tmp_path):
         plot.load_curves(tmp_path, "charts/episodic_return", seeds=[1, 7])
 
 
+def test_until_scores_longer_runs_at_a_shorter_budget(tmp_path):
+    # steps 100..2000: a 20-point run; --until 1000 keeps its first 10 points, whose last 10% is the 10th point
+    write_run(tmp_path, "spread", "DPO-long", 1, [float(i) for i in range(1, 21)])
+    write_run(tmp_path, "spread", "DPO", 1, [float(i) for i in range(1, 11)])
+    curves = plot.load_curves(tmp_path, "charts/episodic_return", until=1000)
+    steps, values = curves["spread"]["DPO-long"][1]
+    assert steps[-1] == 1000 and len(values) == 10
+    scores = plot.final_scores(curves)["spread"]
+    assert scores["DPO-long"][0] == scores["DPO"][0] == 10.0
+    assert plot.final_scores(plot.load_curves(tmp_path, "charts/episodic_return"))["spread"]["DPO-long"][0] == 19.5
+    with pytest.raises(ValueError, match="--until 1500: .*DPO.*stops at step 1000; leave it out"):
+        plot.load_curves(tmp_path, "charts/episodic_return", until=1500)
+    with pytest.raises(ValueError, match="--until must be a positive global step, got 0"):
+        plot.load_curves(tmp_path, "charts/episodic_return", until=0)
+
+
 @pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
 def test_evaluate_a_real_checkpoint(script, tmp_path):
     from cleandpo import evaluate
