@@ -72,6 +72,7 @@ def load_curves(
     if unknown := sorted(set(rename or {}) - {k[1] for k in files}):
         raise ValueError(f"--rename {', '.join(unknown)}: no such algorithm under {root}")
     curves: Curves = defaultdict(lambda: defaultdict(dict))
+    source: dict[tuple[str, str, int], Path] = {}  # (task, label, seed) -> its file, to refuse two under one label
     for (task, algo, seed), path in files.items():
         if (tasks and task not in tasks) or (algos and algo not in algos) or (seeds and seed not in seeds):
             continue
@@ -87,7 +88,14 @@ def load_curves(
             steps, values = steps[steps <= until], values[steps <= until]
         if not np.all(np.isfinite(values)):
             raise ValueError(f"{path}: {metric!r} holds non-finite values at steps {steps[~np.isfinite(values)][:5]}")
-        curves[task][(rename or {}).get(algo, algo)][seed] = (steps, values)
+        label = (rename or {}).get(algo, algo)
+        if (earlier := source.get((task, label, seed))) is not None:
+            raise ValueError(
+                f"--rename: {earlier} and {path} are both {task}/{label} seed {seed}; one would silently replace the"
+                " other: rename one to another label or leave one out (--algos, --seeds)"
+            )
+        source[task, label, seed] = path
+        curves[task][label][seed] = (steps, values)
     return curves
 
 

@@ -273,6 +273,18 @@ def test_until_scores_longer_runs_at_a_shorter_budget(tmp_path):
         plot.load_curves(tmp_path, "charts/episodic_return", until=0)
 
 
+def test_rename_merges_disjoint_seeds_and_refuses_a_collision(tmp_path):
+    # a long run's seed 1 (cut at the short budget) joins the short runs' seed 2 under one label
+    write_run(tmp_path, "spread", "DPO-long", 1, [float(i) for i in range(1, 21)])
+    write_run(tmp_path, "spread", "DPO", 2, [float(i) for i in range(11, 21)])
+    curves = plot.load_curves(tmp_path, "charts/episodic_return", rename={"DPO-long": "DPO"}, until=1000)
+    assert set(curves["spread"]) == {"DPO"} and sorted(curves["spread"]["DPO"]) == [1, 2]
+    assert sorted(plot.final_scores(curves)["spread"]["DPO"]) == [10.0, 20.0]
+    write_run(tmp_path, "spread", "DPO", 1, [float(i) for i in range(1, 11)])  # now both labels hold a seed 1
+    with pytest.raises(ValueError, match="are both spread/DPO seed 1; one would silently replace the other"):
+        plot.load_curves(tmp_path, "charts/episodic_return", rename={"DPO-long": "DPO"}, until=1000)
+
+
 @pytest.mark.parametrize("script", ["dpo_stochastic_game", "iql_stochastic_game"])
 def test_evaluate_a_real_checkpoint(script, tmp_path):
     from cleandpo import evaluate
